@@ -1,0 +1,123 @@
+"""Named, frozen experiment configs (configs as code) and the command-line helper.
+
+Every entry point takes `--config NAME` from this registry, then field overrides:
+
+    python -m experiments.demo --config demo_debug --num-scenes 16 --mesh.data 2
+
+Each stage registers a full-size config and a `*_debug` variant that runs on a CPU in seconds.
+Component configs (workspace bounds, mesh, tokenizer) live beside the code they configure and are
+composed here.
+"""
+
+import dataclasses
+import difflib
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+import tyro
+
+from vla3d_jax.sharding import MeshConfig
+from vla3d_jax.tokenizer import TokenizerConfig
+from vla3d_jax.tokens import BoxBounds
+
+_REGISTRY: dict[str, Any] = {}
+
+
+class UnknownConfigError(KeyError):
+    """Raised for a config name that is not registered; the message suggests the closest."""
+
+    def __str__(self) -> str:  # KeyError would quote the whole message
+        return str(self.args[0])
+
+
+def register(name: str, cfg: Any) -> Any:
+    """Add a frozen dataclass config to the registry under `name` and return it."""
+    if not dataclasses.is_dataclass(cfg) or isinstance(cfg, type):
+        raise TypeError(f"config {name!r} must be a dataclass instance, got {type(cfg).__name__}")
+    if not cfg.__dataclass_params__.frozen:
+        raise TypeError(f"config {name!r}: {type(cfg).__name__} must be a frozen dataclass")
+    if name in _REGISTRY:
+        raise ValueError(f"config {name!r} is already registered")
+    _REGISTRY[name] = cfg
+    return cfg
+
+
+def names(kind: type | None = None) -> list[str]:
+    """Registered names, all of them or only those whose config is an instance of `kind`."""
+    return sorted(n for n, c in _REGISTRY.items() if kind is None or isinstance(c, kind))
+
+
+def get_config[T](name: str, kind: type[T] | None = None) -> T:
+    """The config registered as `name`; an unknown name (or one of the wrong kind) names the
+    closest registered ones."""
+    choices = names(kind)
+    if name not in choices:
+        close = difflib.get_close_matches(name, choices, n=3, cutoff=0.4)
+        hint = f" Did you mean {' or '.join(map(repr, close))}?" if close else ""
+        what = f"{kind.__name__} config" if kind else "config"
+        raise UnknownConfigError(
+            f"unknown {what} {name!r}.{hint} Registered: {', '.join(choices) or 'none'}."
+        )
+    return _REGISTRY[name]
+
+
+def cli[T](kind: type[T], args: Sequence[str] | None = None, default: str | None = None) -> T:
+    """Parse `--config NAME [overrides...]` into a config of type `kind`.
+
+    NAME selects a registered config of that type (`default` when absent); the remaining
+    arguments override its fields through tyro (`--help` lists them with their comments).
+    """
+    args = list(sys.argv[1:] if args is None else args)
+    name = default
+    for i, arg in enumerate(args):
+        if arg == "--config" and i + 1 < len(args):
+            name = args[i + 1]
+            del args[i : i + 2]
+            break
+        if arg.startswith("--config="):
+            name = arg.split("=", 1)[1]
+            del args[i]
+            break
+    if name is None:
+        raise SystemExit(f"--config NAME is required; one of: {', '.join(names(kind))}")
+    try:
+        base = get_config(name, kind)
+    except UnknownConfigError as err:
+        raise SystemExit(f"error: {err}") from None
+    return tyro.cli(kind, default=base, args=args, description=f"{kind.__doc__}\n\n--config {name}")
+
+
+# --------------------------------------------------------------------------------------------
+# Stage configs. Later stages (data generation, pretraining, diffusion, alignment, evaluation)
+# add theirs below, each with a `*_debug` variant.
+
+
+@dataclasses.dataclass(frozen=True)
+class DemoConfig:
+    """The end-to-end path that exists today: synthetic RGB-D scenes -> fused point clouds ->
+    3D boxes -> interaction tokens -> SentencePiece ids -> parsed boxes, scored by 3D IoU."""
+
+    num_scenes: int = 64  # synthetic tabletop scenes, sharded over the mesh's batch axes
+    objects_per_scene: int = 3  # boxes per scene, each a grounding target
+    height: int = 96  # rendered image rows per view
+    width: int = 128  # rendered image columns per view
+    num_points: int = 2048  # points per fused scene cloud, by farthest-point sampling
+    seed: int = 0  # scene layout and everything downstream are a function of it
+    out_dir: str = "runs/demo"  # results JSON and the trained tokenizer go here
+    overwrite: bool = False  # allow writing into an existing out_dir
+    workspace: BoxBounds = BoxBounds()  # bounds that <loc> bins quantise
+    mesh: MeshConfig = MeshConfig()
+    tokenizer: TokenizerConfig = TokenizerConfig()
+
+    def __post_init__(self):
+        for field in ("num_scenes", "objects_per_scene", "height", "width", "num_points"):
+            if getattr(self, field) < 1:
+                raise ValueError(f"DemoConfig.{field} must be >= 1, got {getattr(self, field)}")
+
+
+register("demo", DemoConfig())
+register(
+    "demo_debug",
+    DemoConfig(num_scenes=8, objects_per_scene=2, height=32, width=48, num_points=256),
+)
