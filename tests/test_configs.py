@@ -24,8 +24,11 @@ def test_configs_are_frozen():
 
 
 def test_unknown_name_suggests_closest():
-    with pytest.raises(UnknownConfigError, match=r"unknown DemoConfig config 'demo_debgu'\. "
-                       r"Did you mean 'demo_debug'"):
+    with pytest.raises(
+        UnknownConfigError,
+        match=r"unknown DemoConfig config 'demo_debgu'\. "
+        r"Did you mean 'demo_debug'",
+    ):
         get_config("demo_debgu", DemoConfig)
 
 
