@@ -103,12 +103,14 @@ class DemoConfig:
     height: int = 96  # rendered image rows per view
     width: int = 128  # rendered image columns per view
     num_points: int = 2048  # points per fused scene cloud, by farthest-point sampling
+    max_answer_tokens: int = 48  # fixed length of the encoded answers (longer ones are an error)
     seed: int = 0  # scene layout and everything downstream are a function of it
     out_dir: str = "runs/demo"  # results JSON and the trained tokenizer go here
     overwrite: bool = False  # allow writing into an existing out_dir
     workspace: BoxBounds = BoxBounds()  # bounds that <loc> bins quantise
     mesh: MeshConfig = MeshConfig()
-    tokenizer: TokenizerConfig = TokenizerConfig()
+    # The demo's corpus is a few hundred short answers: let it decide the vocabulary size.
+    tokenizer: TokenizerConfig = TokenizerConfig(hard_vocab_limit=False)
 
     def __post_init__(self):
         for field in ("num_scenes", "objects_per_scene", "height", "width", "num_points"):

@@ -1,5 +1,6 @@
 """Process-level JAX set-up shared by entry points and tests (compilation cache)."""
 
+import json
 import os
 from pathlib import Path
 
@@ -21,3 +22,30 @@ def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     return cache
+
+
+def prepare_run_dir(path: str | os.PathLike, overwrite: bool = False, resume: bool = False) -> Path:
+    """Create the run directory `path`, refusing one that already holds files.
+
+    An existing non-empty directory is an error unless `resume` (keep and continue it) or
+    `overwrite` (write into it, replacing files of the same name) is given.
+    """
+    run = Path(path)
+    if run.exists() and not run.is_dir():
+        raise FileExistsError(f"run directory {run} exists and is not a directory")
+    if run.is_dir() and any(run.iterdir()) and not (overwrite or resume):
+        raise FileExistsError(
+            f"run directory {run} already holds files; pass --resume to continue it or "
+            "--overwrite to write over it"
+        )
+    run.mkdir(parents=True, exist_ok=True)
+    return run
+
+
+def write_json(path: str | os.PathLike, payload: object) -> Path:
+    """Write JSON atomically (temporary file, then rename), so a crash never leaves half a file."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(payload, indent=2, sort_keys=True) + "\n")
+    tmp.replace(path)
+    return path

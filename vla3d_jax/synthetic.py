@@ -109,3 +109,52 @@ def render_boxes(
     ids = jnp.concatenate([jnp.zeros(1, jnp.int32), scene.box_ids], axis=0)
     seg = jnp.where(missed, 0, ids[hit])
     return rgb, depth, seg
+
+
+# Named colours for synthetic objects, so that grounding prompts can name what they ask about.
+PALETTE = {
+    "red": (0.85, 0.15, 0.15),
+    "green": (0.20, 0.70, 0.25),
+    "blue": (0.15, 0.30, 0.85),
+    "yellow": (0.90, 0.80, 0.15),
+    "purple": (0.55, 0.25, 0.70),
+    "orange": (0.95, 0.50, 0.10),
+    "cyan": (0.15, 0.75, 0.80),
+    "pink": (0.95, 0.55, 0.70),
+}
+
+
+def random_scenes(
+    rng: np.random.Generator,
+    num_scenes: int,
+    boxes_per_scene: int,
+    extent: float = 0.3,
+    size_range: tuple[float, float] = (0.04, 0.12),
+    height_range: tuple[float, float] = (0.03, 0.15),
+) -> tuple[BoxScene, list[list[str]]]:
+    """Random tabletop scenes stacked on a leading axis, and each box's colour name per scene.
+
+    Boxes stand on the plane inside [-extent, extent]^2, one per cell of a grid so that they never
+    overlap; colours are distinct within a scene. Host-side and deterministic for `rng`.
+    """
+    grid = int(np.ceil(np.sqrt(boxes_per_scene)))
+    if boxes_per_scene > len(PALETTE):
+        raise ValueError(f"boxes_per_scene={boxes_per_scene} exceeds the {len(PALETTE)} colours")
+    cell = 2 * extent / grid
+    if size_range[1] >= cell:
+        raise ValueError(f"size_range {size_range} does not fit grid cells of {cell:.3f} m")
+    names, colours = list(PALETTE), np.asarray(list(PALETTE.values()), np.float32)
+    scenes, scene_names = [], []
+    for _ in range(num_scenes):
+        cells = rng.choice(grid * grid, boxes_per_scene, replace=False)
+        size = rng.uniform(*size_range, (boxes_per_scene, 2))
+        height = rng.uniform(*height_range, (boxes_per_scene, 1))
+        # Centre each box at a random spot of its cell that keeps it inside the cell.
+        corner = np.stack([cells % grid, cells // grid], axis=-1) * cell - extent
+        centre = corner + size / 2 + rng.uniform(0, 1, (boxes_per_scene, 2)) * (cell - size)
+        lo = np.concatenate([centre - size / 2, np.zeros((boxes_per_scene, 1))], axis=-1)
+        hi = np.concatenate([centre + size / 2, height], axis=-1)
+        pick = rng.choice(len(names), boxes_per_scene, replace=False)
+        scenes.append(make_scene(lo, hi, colours[pick]))
+        scene_names.append([names[i] for i in pick])
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *scenes), scene_names

@@ -50,6 +50,9 @@ log = logging.getLogger(__name__)
 class TokenizerConfig:
     vocab_size: int = 1200  # total pieces, the 779 special tokens and sentinels included
     t5_extra_ids: int = 0  # T5 `<extra_id_N>` sentinels; 100 to mirror FlanT5's layout
+    # False lets a corpus too small for vocab_size give fewer pieces; models read the real size
+    # from Tokenizer.vocab_size, never from this config.
+    hard_vocab_limit: bool = True
 
     def __post_init__(self):
         floor = len(special_tokens()) + self.t5_extra_ids + 3  # + pad, eos, unk
@@ -63,7 +66,13 @@ class TokenizerConfig:
 
     def train(self, corpus: Iterable[str], out_dir: str | os.PathLike | None) -> "Tokenizer":
         """Train this tokenizer on `corpus` (see `train_tokenizer`)."""
-        return train_tokenizer(corpus, out_dir, self.vocab_size, t5_extra_ids=self.t5_extra_ids)
+        return train_tokenizer(
+            corpus,
+            out_dir,
+            self.vocab_size,
+            t5_extra_ids=self.t5_extra_ids,
+            hard_vocab_limit=self.hard_vocab_limit,
+        )
 
 
 def t5_sentinels(n: int = 100) -> list[str]:
