@@ -1,0 +1,232 @@
+"""Benchmarks: each prints a table and writes JSON (with the hardware it ran on).
+
+    python -m experiments.bench env --json runs/bench/env_cpu.json                 # CPU: B=1, 64
+    python -m experiments.bench env --batch-sizes 1 64 1024 4096 --json env.json   # on a GPU
+    python -m experiments.bench env --help
+
+`env`: the full playtable (or rlbench) scene. For each batch size it times the jit compile, raw
+physics steps/s (`mjx.step`), control steps/s (IK + physics substeps) with and without rendering,
+rendered frames/s of our camera, and, side by side, `mujoco.Renderer` (OpenGL) frames/s on the
+same scene and resolution. A "frame" is one view's RGB + depth + segmentation image.
+"""
+
+import os
+
+# The OpenGL renderer column needs EGL, chosen before anything imports mujoco.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import dataclasses
+import platform
+import time
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import tyro
+
+from vla3d_jax.runtime import enable_compilation_cache, write_json
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvBench:
+    """Simulator throughput: physics, control, camera, and MuJoCo's OpenGL renderer."""
+
+    scene: str = "playtable"  # "playtable" or "rlbench"
+    batch_sizes: tuple[int, ...] = (1, 64)  # worlds per batch; add 1024 4096 on an accelerator
+    steps: int = 8  # control steps per timed call (a lax.scan), to amortise dispatch
+    repeats: int = 3  # timed calls per measurement; the best is reported
+    height: int = 128  # image rows per view
+    width: int = 128  # image columns per view
+    gl: bool = True  # also time mujoco.Renderer (needs EGL; MUJOCO_GL=egl is set for it)
+    gl_frames: int = 40  # frames rendered by mujoco.Renderer per view
+    json: str | None = None  # write the results here
+
+
+def _hardware() -> dict[str, Any]:
+    dev = jax.devices()[0]
+    return {
+        "backend": jax.default_backend(),
+        "device": getattr(dev, "device_kind", str(dev)),
+        "device_count": jax.device_count(),
+        "cpu_count": os.cpu_count(),
+        "processor": platform.processor() or platform.machine(),
+        "jax": jax.__version__,
+    }
+
+
+def _time(fn: Callable, *args, repeats: int) -> tuple[float, float]:
+    """(compile seconds, best run seconds) of a jitted `fn` on `args`."""
+    t0 = time.perf_counter()
+    compiled = fn.lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(compiled(*args))  # warm-up
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        best = min(best, time.perf_counter() - t0)
+    return compile_s, best
+
+
+def _frames_checksum(frames: dict[str, jax.Array]) -> jax.Array:
+    """A scalar that depends on every pixel, so XLA cannot drop any of the rendering."""
+    depth = jnp.where(jnp.isfinite(frames["depth"]), frames["depth"], 0.0)
+    return (
+        jnp.sum(frames["rgb"].astype(jnp.float32)) + jnp.sum(depth) + jnp.sum(frames["seg"])
+    ).astype(jnp.float32)
+
+
+def _gl_frames_per_s(scene, cfg: EnvBench) -> float | None:
+    """mujoco.Renderer frames/s (RGB + depth + segmentation per view) on the home state."""
+    import mujoco
+
+    m = scene.mj_model
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, m.key("home").id)
+    mujoco.mj_forward(m, d)
+    try:
+        renderer = mujoco.Renderer(m, cfg.height, cfg.width)
+    except Exception as err:  # noqa: BLE001 - reported in the table, the rest still runs
+        print(f"mujoco.Renderer unavailable ({err}); skipping the OpenGL column")
+        return None
+    t0 = time.perf_counter()
+    for _ in range(cfg.gl_frames):
+        for cam in scene.cameras:
+            renderer.update_scene(d, cam)
+            renderer.disable_depth_rendering()
+            renderer.disable_segmentation_rendering()
+            renderer.render()
+            renderer.enable_depth_rendering()
+            renderer.render()
+            renderer.disable_depth_rendering()
+            renderer.enable_segmentation_rendering()
+            renderer.render()
+    renderer.close()
+    return cfg.gl_frames * len(scene.cameras) / (time.perf_counter() - t0)
+
+
+def bench_env(cfg: EnvBench) -> dict[str, Any]:
+    from mujoco import mjx
+
+    from envs_mjx import camera as camera_lib
+    from envs_mjx import control
+    from envs_mjx import scene as scene_lib
+
+    scene = scene_lib.load_scene(cfg.scene)
+    m = scene.mjx_model
+    ctrl_cfg = control.ControlConfig()
+    substeps = ctrl_cfg.substeps(scene)
+    cam = camera_lib.CameraConfig(height=cfg.height, width=cfg.width).create(
+        scene.mj_model, scene.geom_object
+    )
+    views = len(cam.cfg.cameras)
+    home = scene_lib.home_data(scene)
+    hold = jnp.asarray(control.home_action(scene))
+
+    def physics(d):
+        step = jax.vmap(lambda x: mjx.step(m, x))
+        return jax.lax.scan(lambda x, _: (step(x), None), d, None, cfg.steps * substeps)[0]
+
+    def controlled(d, actions):
+        step = jax.vmap(lambda x, a: control.control_step(scene, x, a, ctrl_cfg))
+        return jax.lax.scan(lambda x, _: (step(x, actions), None), d, None, cfg.steps)[0]
+
+    def controlled_render(d, actions):
+        step = jax.vmap(lambda x, a: control.control_step(scene, x, a, ctrl_cfg))
+
+        def body(carry, _):
+            x, acc = carry
+            x = step(x, actions)
+            return (x, acc + _frames_checksum(camera_lib.render_batch(cam, m, x))), None
+
+        return jax.lax.scan(body, (d, jnp.float32(0)), None, cfg.steps)[0]
+
+    def render_only(d):
+        def body(acc, _):
+            return acc + _frames_checksum(camera_lib.render_batch(cam, m, d)), None
+
+        return jax.lax.scan(body, jnp.float32(0), None, cfg.steps)[0]
+
+    rows = []
+    for batch in cfg.batch_sizes:
+        d = jax.tree.map(lambda x, b=batch: jnp.broadcast_to(x, (b,) + x.shape), home)
+        # Small per-world offsets of the held pose, so IK has real work in every world.
+        offsets = jax.random.uniform(jax.random.key(batch), (batch, 7), minval=-0.03, maxval=0.03)
+        actions = hold + offsets.at[:, 3:].set(0.0)
+        c_phys, t_phys = _time(jax.jit(physics), d, repeats=cfg.repeats)
+        c_ctrl, t_ctrl = _time(jax.jit(controlled), d, actions, repeats=cfg.repeats)
+        c_cr, t_cr = _time(jax.jit(controlled_render), d, actions, repeats=cfg.repeats)
+        c_rend, t_rend = _time(jax.jit(render_only), d, repeats=cfg.repeats)
+        rows.append(
+            {
+                "batch": batch,
+                "compile_s": {
+                    "physics": c_phys,
+                    "control": c_ctrl,
+                    "control_render": c_cr,
+                    "render": c_rend,
+                },
+                "physics_steps_per_s": batch * cfg.steps * substeps / t_phys,
+                "control_steps_per_s": batch * cfg.steps / t_ctrl,
+                "control_render_steps_per_s": batch * cfg.steps / t_cr,
+                "frames_per_s": batch * cfg.steps * views / t_rend,
+            }
+        )
+        _print_env_row(rows[-1], header=len(rows) == 1)
+    gl = _gl_frames_per_s(scene, cfg) if cfg.gl else None
+    print(
+        f"mujoco.Renderer ({cfg.height}x{cfg.width}, rgb+depth+seg): "
+        + (f"{gl:.1f} frames/s" if gl else "not measured")
+    )
+    return {
+        "benchmark": "env",
+        "config": dataclasses.asdict(cfg),
+        "hardware": _hardware(),
+        "scene": {
+            "name": cfg.scene,
+            "nq": scene.mj_model.nq,
+            "nv": scene.mj_model.nv,
+            "ngeom": scene.mj_model.ngeom,
+            "contact_pairs": len(scene_lib.contact_pairs(scene.mj_model)),
+            "timestep": float(scene.mj_model.opt.timestep),
+            "substeps": substeps,
+            "control_hz": ctrl_cfg.control_hz,
+            "views": views,
+        },
+        "rows": rows,
+        "gl_frames_per_s": gl,
+    }
+
+
+def _print_env_row(r: dict[str, Any], header: bool) -> None:
+    if header:
+        print(
+            f"{'batch':>6} {'compile s (phys/ctrl/c+r/rend)':>32} {'phys st/s':>11} "
+            f"{'ctrl st/s':>10} {'ctrl+render st/s':>17} {'frames/s':>10}"
+        )
+    c = r["compile_s"]
+    compile_s = f"{c['physics']:.0f}/{c['control']:.0f}/{c['control_render']:.0f}/{c['render']:.0f}"
+    print(
+        f"{r['batch']:>6} {compile_s:>32} {r['physics_steps_per_s']:>11.0f} "
+        f"{r['control_steps_per_s']:>10.0f} {r['control_render_steps_per_s']:>17.0f} "
+        f"{r['frames_per_s']:>10.0f}"
+    )
+
+
+_BENCHMARKS = {"env": (EnvBench, bench_env)}
+
+
+def main() -> None:
+    enable_compilation_cache()
+    cfg = tyro.extras.subcommand_cli_from_dict({k: kind for k, (kind, _) in _BENCHMARKS.items()})
+    run = next(fn for kind, fn in _BENCHMARKS.values() if type(cfg) is kind)
+    results = run(cfg)
+    if cfg.json:
+        os.makedirs(os.path.dirname(os.path.abspath(cfg.json)), exist_ok=True)
+        write_json(cfg.json, results)
+        print(f"wrote {cfg.json}")
+
+
+if __name__ == "__main__":
+    main()
