@@ -143,10 +143,17 @@ def bench_env(cfg: EnvBench) -> dict[str, Any]:
         return jax.lax.scan(body, (d, jnp.float32(0)), None, cfg.steps)[0]
 
     def render_only(d):
-        def body(acc, _):
-            return acc + _frames_checksum(camera_lib.render_batch(cam, m, d)), None
+        batch = jax.tree.leaves(d)[0].shape[0]
 
-        return jax.lax.scan(body, jnp.float32(0), None, cfg.steps)[0]
+        def body(acc, i):
+            # A different, negligible camera offset per iteration: without it the render is
+            # loop-invariant and XLA hoists it out of the scan, timing one frame for `steps`.
+            shift = jnp.eye(4).at[2, 3].set(1e-6 * i.astype(jnp.float32))
+            jitter = jnp.broadcast_to(shift, (batch, views, 4, 4))
+            frames = camera_lib.render_batch(cam, m, d, jitter=jitter)
+            return acc + _frames_checksum(frames), None
+
+        return jax.lax.scan(body, jnp.float32(0), jnp.arange(cfg.steps))[0]
 
     rows = []
     for batch in cfg.batch_sizes:
