@@ -9,7 +9,10 @@ The API (`State`, `Env`, `MjxEnv`) is in `envs_mjx.env`, wrappers in `envs_mjx.w
 Importing this package registers every environment.
 """
 
-from envs_mjx import trivial  # noqa: F401  (registers point_reach, point_reach_pixels, mjx_boxes)
+from envs_mjx import (
+    tasks,  # noqa: F401  (registers the scene task suites, e.g. calvin/<task>)
+    trivial,  # noqa: F401  (registers point_reach, point_reach_pixels, mjx_boxes)
+)
 from envs_mjx.env import Env, MjxEnv, MjxEnvConfig, State
 from envs_mjx.registry import ALL_TASKS, UnknownEnvError, make, register
 

@@ -22,6 +22,16 @@ from vla3d_jax.testing import assert_lowers
 B = 4  # worlds per batch: small, so MJX tests stay cheap
 
 
+def _one_per_program() -> list[str]:
+    """Registered names, one per compiled program: the tasks of a scene suite (`<suite>/<task>`)
+    share one step, so only the suite's first is compiled here; tests/test_tasks_<suite>.py
+    covers every task of it through the traced task id."""
+    first = {}
+    for name in envs_mjx.ALL_TASKS:
+        first.setdefault(name.split("/")[0] if "/" in name else name, name)
+    return list(first.values())
+
+
 def _host(tree):
     """A numpy copy of a pytree (typed keys as their raw data), safe from buffer donation."""
 
@@ -76,7 +86,7 @@ def _check_finite(name: str, state: State) -> None:
         assert np.isfinite(np.asarray(x)).all(), f"{name}: {key} is not finite"
 
 
-@pytest.mark.parametrize("name", list(envs_mjx.ALL_TASKS))
+@pytest.mark.parametrize("name", _one_per_program())
 def test_every_registered_env_resets_and_steps(name):
     env, reset, step, _ = _batched(name)
     spec = env.observation_spec  # per world, from jax.eval_shape of the env's reset
@@ -128,7 +138,7 @@ def test_jitted_step_traces_once():
     assert int(state.info["steps"][0]) == 1
 
 
-@pytest.mark.parametrize("name", list(envs_mjx.ALL_TASKS))
+@pytest.mark.parametrize("name", _one_per_program())
 def test_reset_and_step_lower_for_tpu(name):
     env = envs_mjx.make(name)
     key = jax.ShapeDtypeStruct((), jax.random.key(0).dtype)
