@@ -38,6 +38,9 @@ class EnvBench:
     repeats: int = 3  # timed calls per measurement; the best is reported
     height: int = 128  # image rows per view
     width: int = 128  # image columns per view
+    camera_backend: str = "fused"  # the camera's caster: "fused" (default) or "mjx" (mjx.ray)
+    camera_tile: int = 16  # pixel tile side the fused caster culls geoms against (0: whole view)
+    parts: tuple[str, ...] = ("physics", "control", "control_render", "render")  # what to time
     gl: bool = True  # also time mujoco.Renderer (needs EGL; MUJOCO_GL=egl is set for it)
     gl_frames: int = 40  # frames rendered by mujoco.Renderer per view
     json: str | None = None  # write the results here
@@ -117,9 +120,12 @@ def bench_env(cfg: EnvBench) -> dict[str, Any]:
     m = scene.mjx_model
     ctrl_cfg = control.ControlConfig()
     substeps = ctrl_cfg.substeps(scene)
-    cam = camera_lib.CameraConfig(height=cfg.height, width=cfg.width).create(
-        scene.mj_model, scene.geom_object
-    )
+    unknown = set(cfg.parts) - set(_PARTS)
+    if unknown:
+        raise SystemExit(f"--parts: unknown {sorted(unknown)}; choose from {list(_PARTS)}")
+    cam = camera_lib.CameraConfig(
+        height=cfg.height, width=cfg.width, backend=cfg.camera_backend, tile=cfg.camera_tile
+    ).create(scene.mj_model, scene.geom_object)
     views = len(cam.cfg.cameras)
     home = scene_lib.home_data(scene)
     hold = jnp.asarray(control.home_action(scene))
@@ -161,25 +167,18 @@ def bench_env(cfg: EnvBench) -> dict[str, Any]:
         # Small per-world offsets of the held pose, so IK has real work in every world.
         offsets = jax.random.uniform(jax.random.key(batch), (batch, 7), minval=-0.03, maxval=0.03)
         actions = hold + offsets.at[:, 3:].set(0.0)
-        c_phys, t_phys = _time(jax.jit(physics), d, repeats=cfg.repeats)
-        c_ctrl, t_ctrl = _time(jax.jit(controlled), d, actions, repeats=cfg.repeats)
-        c_cr, t_cr = _time(jax.jit(controlled_render), d, actions, repeats=cfg.repeats)
-        c_rend, t_rend = _time(jax.jit(render_only), d, repeats=cfg.repeats)
-        rows.append(
-            {
-                "batch": batch,
-                "compile_s": {
-                    "physics": c_phys,
-                    "control": c_ctrl,
-                    "control_render": c_cr,
-                    "render": c_rend,
-                },
-                "physics_steps_per_s": batch * cfg.steps * substeps / t_phys,
-                "control_steps_per_s": batch * cfg.steps / t_ctrl,
-                "control_render_steps_per_s": batch * cfg.steps / t_cr,
-                "frames_per_s": batch * cfg.steps * views / t_rend,
-            }
-        )
+        programs = {
+            "physics": (physics, (d,), cfg.steps * substeps),
+            "control": (controlled, (d, actions), cfg.steps),
+            "control_render": (controlled_render, (d, actions), cfg.steps),
+            "render": (render_only, (d,), cfg.steps * views),
+        }
+        row: dict[str, Any] = {"batch": batch, "compile_s": {}}
+        for part in cfg.parts:
+            fn, args, per_call = programs[part]
+            row["compile_s"][part], seconds = _time(jax.jit(fn), *args, repeats=cfg.repeats)
+            row[_RATE_KEYS[part]] = batch * per_call / seconds
+        rows.append(row)
         _print_env_row(rows[-1], header=len(rows) == 1)
     gl = _gl_frames_per_s(scene, cfg) if cfg.gl else None
     print(
@@ -206,18 +205,28 @@ def bench_env(cfg: EnvBench) -> dict[str, Any]:
     }
 
 
+_PARTS = ("physics", "control", "control_render", "render")
+_RATE_KEYS = {
+    "physics": "physics_steps_per_s",
+    "control": "control_steps_per_s",
+    "control_render": "control_render_steps_per_s",
+    "render": "frames_per_s",
+}
+
+
 def _print_env_row(r: dict[str, Any], header: bool) -> None:
+    """One table row; parts that were not timed print as '-'."""
     if header:
         print(
             f"{'batch':>6} {'compile s (phys/ctrl/c+r/rend)':>32} {'phys st/s':>11} "
             f"{'ctrl st/s':>10} {'ctrl+render st/s':>17} {'frames/s':>10}"
         )
     c = r["compile_s"]
-    compile_s = f"{c['physics']:.0f}/{c['control']:.0f}/{c['control_render']:.0f}/{c['render']:.0f}"
+    compile_s = "/".join(f"{c[p]:.0f}" if p in c else "-" for p in _PARTS)
+    rates = [f"{r[_RATE_KEYS[p]]:.0f}" if _RATE_KEYS[p] in r else "-" for p in _PARTS]
     print(
-        f"{r['batch']:>6} {compile_s:>32} {r['physics_steps_per_s']:>11.0f} "
-        f"{r['control_steps_per_s']:>10.0f} {r['control_render_steps_per_s']:>17.0f} "
-        f"{r['frames_per_s']:>10.0f}"
+        f"{r['batch']:>6} {compile_s:>32} {rates[0]:>11} {rates[1]:>10} {rates[2]:>17} "
+        f"{rates[3]:>10}"
     )
 
 

@@ -1,0 +1,1 @@
+"""Converters from user-supplied Hugging Face / diffusers safetensors into our parameters."""
