@@ -1,0 +1,1 @@
+"""Evaluation: offline text, box, action, image and point-cloud metrics; batched rollouts."""
