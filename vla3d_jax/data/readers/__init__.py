@@ -1,0 +1,1 @@
+"""Readers that turn real recordings (MCAP, LeRobot, RLDS) into our episode schema."""
