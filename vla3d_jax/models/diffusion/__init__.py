@@ -1,0 +1,1 @@
+"""Goal-generation diffusion: schedules, losses, samplers, RGB-D autoencoder, latent UNet, point transformer."""
