@@ -123,3 +123,36 @@ register(
     "demo_debug",
     DemoConfig(num_scenes=8, objects_per_scene=2, height=32, width=48, num_points=256),
 )
+
+
+# Data generation (`python -m experiments.generate_data`).
+from vla3d_jax.data.annotate import AnnotateConfig  # noqa: E402
+from vla3d_jax.data.generate import GenerateConfig  # noqa: E402
+from vla3d_jax.data.sim import SIM_ACTION_BOUNDS, RecordConfig  # noqa: E402
+from vla3d_jax.data.templates import TemplateConfig  # noqa: E402
+
+register("generate_calvin", GenerateConfig(out="data/calvin"))
+register(
+    "generate_rlbench",
+    GenerateConfig(out="data/rlbench", record=RecordConfig(suite="rlbench", max_steps=300)),
+)
+register(
+    "generate_debug",
+    GenerateConfig(
+        out="data/debug",
+        episodes=8,
+        episodes_per_shard=8,
+        record=RecordConfig(
+            suite="calvin",
+            tasks=("open_drawer", "turn_on_led", "move_slider_left", "lift_red_block_table"),
+            max_steps=160,
+            frame_every=10,
+            image_size=(48, 64),
+        ),
+        annotate=AnnotateConfig(num_points=256),
+        templates=TemplateConfig(
+            localization_objects=2, action_frames=1, action_bounds=SIM_ACTION_BOUNDS
+        ),
+        val_fraction=0.25,
+    ),
+)

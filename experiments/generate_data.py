@@ -1,0 +1,31 @@
+"""Generate a synthetic 3D-language-action dataset from the MJX scripted experts.
+
+    python -m experiments.generate_data --config generate_debug              # a few minutes on CPU
+    python -m experiments.generate_data --config generate_calvin --out DIR --episodes 4096 --seed 0
+    python -m experiments.generate_data --config generate_calvin --out DIR --resume   # continue
+
+Writes ArrayRecord shards, `manifest.json` (finished shards), `dataset_info.json` and a
+SentencePiece tokenizer trained on the training text into `--out`. Reruns with the same config and
+seed give the same bytes; an interrupted run continues with `--resume`.
+"""
+
+from vla3d_jax import configs
+from vla3d_jax.data.generate import GenerateConfig, generate
+from vla3d_jax.runtime import enable_compilation_cache
+
+
+def main(argv: list[str] | None = None) -> dict:
+    cfg = configs.cli(GenerateConfig, argv, default="generate_debug")
+    enable_compilation_cache()
+    info = generate(cfg)
+    ep = info["episodes"]
+    print(
+        f"{cfg.out}: {ep.get('kept', 0)} episodes kept ({ep.get('failed', 0)} failed, "
+        f"{ep.get('diverged', 0)} diverged) -> {info['num_records']} records; "
+        f"{len(info['tasks'])} tasks, families {info['families']}"
+    )
+    return info
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,115 @@
+"""Synthetic data generation end to end on a tiny config: determinism, resume after an
+interrupt, refusals, and the Grain loader on the result (8 fake devices). One recording program
+is compiled for the whole module (the recorder is shared per config)."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from experiments import generate_data
+from vla3d_jax.data import generate as gen
+from vla3d_jax.data import shards
+from vla3d_jax.data.pipeline import Loader, LoaderConfig
+from vla3d_jax.sharding import MeshConfig, make_mesh
+from vla3d_jax.tokenizer import Tokenizer
+from vla3d_jax.tokens import parse_box
+
+ARGS = [
+    "--config", "generate_debug",
+    "--episodes", "4",
+    "--episodes-per-shard", "2",
+    "--record.tasks", "open_drawer", "turn_on_led",
+    "--record.max-steps", "150",
+    "--record.frame-every", "15",
+    "--record.image-size", "32", "40",
+    "--annotate.num-points", "128",
+    "--val-fraction", "0.3",
+]  # fmt: skip
+
+
+def _files(d):
+    return {p.name: p.read_bytes() for p in sorted(d.iterdir()) if p.suffix == ".array_record"}
+
+
+@pytest.fixture(scope="module")
+def first(tmp_path_factory):
+    out = tmp_path_factory.mktemp("gen") / "a"
+    info = generate_data.main([*ARGS, "--out", str(out)])
+    return out, info
+
+
+def test_generates_a_dataset(first):
+    out, info = first
+    assert info["episodes"]["kept"] == 4 and info["episodes"]["failed"] == 0
+    assert info["tasks"] == {"open_drawer": 2, "turn_on_led": 2}
+    assert sum(info["num_records"].values()) == sum(info["families"].values()) > 0
+    assert set(info["families"]) == set(gen.FAMILIES)
+    stats = info["statistics"]["actions"]
+    assert len(stats["mean"]) == 7 and 0.0 <= stats["mean"][6] <= 1.0
+    assert (out / "tokenizer").is_dir() and (out / shards.MANIFEST).exists()
+    for split, files in info["shards"].items():
+        for name in files:
+            for rec in shards.read_records(out / name):
+                meta = shards.decode_sample(rec)["meta"]
+                assert meta["split"] == split
+                if meta["family"] == "localization":
+                    assert parse_box(meta["answer"]).ok
+
+
+def test_rerun_gives_the_same_bytes(first, tmp_path):
+    out, info = first
+    info2 = generate_data.main([*ARGS, "--out", str(tmp_path / "b")])
+    assert _files(tmp_path / "b") == _files(out)
+    assert info2["shards"] == info["shards"] and info2["statistics"] == info["statistics"]
+
+
+def test_resume_after_interrupt_loses_and_duplicates_nothing(first, tmp_path, monkeypatch):
+    out, _ = first
+    real = gen._batch
+
+    def crash_on_second(cfg, recorder, annotator, out_, b):
+        if b == 1:
+            (out_ / "train-00001.array_record.tmp").write_bytes(b"half a shard")
+            raise KeyboardInterrupt
+        return real(cfg, recorder, annotator, out_, b)
+
+    monkeypatch.setattr(gen, "_batch", crash_on_second)
+    c = tmp_path / "c"
+    with pytest.raises(KeyboardInterrupt):
+        generate_data.main([*ARGS, "--out", str(c)])
+    manifest = json.loads((c / shards.MANIFEST).read_text())
+    assert [e["batch"] for e in manifest["shards"]] == [0] and not (c / shards.INFO).exists()
+    monkeypatch.setattr(gen, "_batch", real)
+    generate_data.main([*ARGS, "--out", str(c), "--resume"])
+    assert _files(c) == _files(out) and not list(c.glob("*.tmp"))
+
+
+def test_refuses_existing_dir_and_changed_config(first):
+    out, _ = first
+    with pytest.raises(FileExistsError, match="--resume"):
+        generate_data.main([*ARGS, "--out", str(out)])
+    with pytest.raises(ValueError, match="different configuration"):
+        generate_data.main([*ARGS, "--out", str(out), "--resume", "--seed", "5"])
+
+
+def test_loader_batches_sharded_and_resumable(first):
+    out, info = first
+    tok = Tokenizer.load(out / "tokenizer")
+    mesh = make_mesh(MeshConfig(data=8, fsdp=1))
+    cfg = LoaderConfig(batch_size=8, read_threads=1)
+    loader = Loader([out], "train", cfg, tok, mesh)
+    batch = next(loader)
+    assert batch["rgb"].shape == (8, 2, 2, 32, 40, 3) and batch["rgb"].dtype == np.uint8
+    assert batch["start_xyz"].shape == (8, 128, 3)
+    assert len(batch["prompt_ids"].sharding.device_set) == 8
+    assert jax.device_get(batch["scene_valid"])[:, 0].all()
+    state = loader.get_state()
+    nxt = jax.device_get(next(loader))
+    loader.set_state(state)
+    again = jax.device_get(next(loader))
+    for k in nxt:
+        np.testing.assert_array_equal(nxt[k], again[k])
+    only = Loader([out], "train", LoaderConfig(batch_size=4, families=("localization",)), tok)
+    assert (np.asarray(next(only)["mode"]) == 1).all()

@@ -1,0 +1,1 @@
+"""3D embodied instruction data: episode schema, annotation, templates, shards, loader."""

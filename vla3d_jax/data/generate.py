@@ -1,0 +1,259 @@
+"""Synthetic dataset generation: expert episodes from MJX, annotated in 3D and in language, written
+as ArrayRecord shards, resumable, deterministic for a seed.
+
+Episodes are numbered 0..N-1; episode i is a function of (seed, i) alone, and batch b holds
+episodes [b*E, (b+1)*E) (E = `episodes_per_shard`) and writes the shards `train-<b>` and
+`val-<b>` (the split of an episode is a hash of its index). Finished batches are listed in the
+manifest, so a rerun with `resume` continues after the last finished batch and produces the same
+bytes as an uninterrupted run.
+"""
+
+import dataclasses
+import json
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from vla3d_jax.data import shards
+from vla3d_jax.data.annotate import AnnotateConfig, annotate
+from vla3d_jax.data.schema import ACTION_SIZE, SCHEMA_VERSION, Episode
+from vla3d_jax.data.sim import SIM_ACTION_BOUNDS, RecordConfig, Recorder, recorder_for
+from vla3d_jax.data.templates import FAMILIES, Annotator, TemplateConfig
+from vla3d_jax.runtime import prepare_run_dir, write_json
+from vla3d_jax.tokenizer import TokenizerConfig
+
+GENERATOR_VERSION = "vla3d-jax-sim-1"
+SPLITS = ("train", "val")
+
+
+@dataclasses.dataclass(frozen=True)
+class GenerateConfig:
+    """Synthetic 3D-language-action data from the MJX experts."""
+
+    out: str = "data/calvin"  # output directory
+    episodes: int = 2048  # episode indices 0..episodes-1 are attempted (failures are dropped)
+    episodes_per_shard: int = 64  # worlds simulated in one batch = episodes per shard
+    seed: int = 0  # everything is a function of it
+    val_fraction: float = 0.1  # share of episodes held out (by a hash of the episode index)
+    record: RecordConfig = RecordConfig()
+    annotate: AnnotateConfig = AnnotateConfig()
+    templates: TemplateConfig = TemplateConfig(action_bounds=SIM_ACTION_BOUNDS)
+    tokenizer: TokenizerConfig = TokenizerConfig(hard_vocab_limit=False)
+    resume: bool = False  # continue an interrupted run in `out`
+    overwrite: bool = False  # delete `out` first
+
+    def __post_init__(self):
+        if self.episodes < 1 or self.episodes_per_shard < 1:
+            raise ValueError(
+                f"GenerateConfig.episodes and episodes_per_shard must be >= 1, got "
+                f"{self.episodes} and {self.episodes_per_shard}"
+            )
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(
+                f"GenerateConfig.val_fraction must be in [0, 1), got {self.val_fraction}"
+            )
+
+
+def split_of(index: int, val_fraction: float) -> str:
+    """ "val" for a fixed pseudo-random share of episode indices, else "train"."""
+    h = (index * 2654435761 + 0x9E3779B9) % (1 << 32)
+    return "val" if h / (1 << 32) < val_fraction else "train"
+
+
+def _content_config(cfg: GenerateConfig) -> dict[str, Any]:
+    """The fields that decide the data (not where it goes or how the run was started)."""
+    d = dataclasses.asdict(cfg)
+    for k in ("out", "resume", "overwrite", "episodes"):
+        d.pop(k)
+    return json.loads(json.dumps(d))
+
+
+class _Moments:
+    """Per-dimension count / sum / sum of squares / min / max, mergeable across shards."""
+
+    @staticmethod
+    def of(x: np.ndarray) -> dict[str, Any]:
+        x = x.astype(np.float64)
+        return {
+            "count": int(x.shape[0]),
+            "sum": x.sum(0).tolist(),
+            "sumsq": (x * x).sum(0).tolist(),
+            "min": x.min(0).tolist(),
+            "max": x.max(0).tolist(),
+        }
+
+    @staticmethod
+    def merge(parts: list[dict[str, Any]]) -> dict[str, Any] | None:
+        parts = [p for p in parts if p and p["count"]]
+        if not parts:
+            return None
+        count = sum(p["count"] for p in parts)
+        total = np.sum([p["sum"] for p in parts], 0)
+        sq = np.sum([p["sumsq"] for p in parts], 0)
+        mean = total / count
+        std = np.sqrt(np.maximum(sq / count - mean * mean, 0.0))
+        return {
+            "count": count,
+            "mean": mean.tolist(),
+            "std": std.tolist(),
+            "min": np.min([p["min"] for p in parts], 0).tolist(),
+            "max": np.max([p["max"] for p in parts], 0).tolist(),
+        }
+
+
+def _span(cfg: GenerateConfig, b: int) -> list[int]:
+    e = cfg.episodes_per_shard
+    return [b * e, min((b + 1) * e, cfg.episodes)]
+
+
+def _batch(
+    cfg: GenerateConfig, recorder: Recorder, annotator: Annotator, out: Path, b: int
+) -> dict[str, Any]:
+    """Simulate, annotate and write batch `b`; return its manifest entry."""
+    indices = np.arange(*_span(cfg, b))
+    episodes, counts = recorder.record(cfg.seed, indices, pad_to=cfg.episodes_per_shard)
+    records: dict[str, list[bytes]] = {s: [] for s in SPLITS}
+    tasks: dict[str, int] = {}
+    families: dict[str, int] = {}
+    kept: dict[str, list[Episode]] = {s: [] for s in SPLITS}
+    for ep in episodes:
+        index = int(ep.metadata["index"])
+        split = split_of(index, cfg.val_fraction)
+        ann = annotate(ep, cfg.annotate, seed=(cfg.seed * 1_000_003 + index) % (1 << 31))
+        for sample in annotator.samples(ep, ann, cfg.seed):
+            records[split].append(shards.encode_sample(ep, ann, sample, split))
+            families[sample.family] = families.get(sample.family, 0) + 1
+        tasks[ep.task] = tasks.get(ep.task, 0) + 1
+        kept[split].append(ep)
+    files = {}
+    for split in SPLITS:
+        if records[split]:
+            files[split] = shards.write_shard(out / f"{split}-{b:05d}.array_record", records[split])
+    train = kept["train"]
+    return {
+        "batch": b,
+        "indices": [int(indices[0]), int(indices[-1]) + 1],
+        "files": files,
+        "counts": counts,
+        "episodes_per_split": {s: len(kept[s]) for s in SPLITS},
+        "tasks": tasks,
+        "families": families,
+        # Normalisation statistics come from the training split only.
+        "actions": _Moments.of(np.concatenate([ep.actions for ep in train])) if train else None,
+        "proprio": _Moments.of(np.concatenate([ep.proprio for ep in train])) if train else None,
+    }
+
+
+def _corpus(out: Path, files: list[str]):
+    for name in files:
+        for rec in shards.read_records(out / name):
+            meta = shards.decode_sample(rec, name)["meta"]
+            yield meta["prompt"]
+            yield meta["answer"]
+
+
+def _finish(cfg: GenerateConfig, recorder: Recorder, out: Path, manifest: dict) -> dict[str, Any]:
+    """Write dataset_info.json (and the tokenizer trained on the training text)."""
+    entries = sorted(manifest["shards"], key=lambda x: x["batch"])
+    files = {s: [e["files"][s]["file"] for e in entries if s in e["files"]] for s in SPLITS}
+
+    def total(key: str) -> dict[str, int]:
+        out_: dict[str, int] = {}
+        for e in entries:
+            for k, v in e[key].items():
+                out_[k] = out_.get(k, 0) + v
+        return out_
+
+    if not files["train"]:
+        raise RuntimeError(f"{out}: no training episodes were kept; see the counts in the manifest")
+    tokenizer = cfg.tokenizer.train(_corpus(out, files["train"]), out / "tokenizer")
+    h, w = cfg.record.image_size
+    info = {
+        "generator": GENERATOR_VERSION,
+        "schema_version": SCHEMA_VERSION,
+        "record_version": shards.RECORD_VERSION,
+        "seed": cfg.seed,
+        "config": _content_config(cfg) | {"episodes": cfg.episodes},
+        "source": f"sim/{'playtable' if cfg.record.suite == 'calvin' else 'rlbench'}",
+        "shards": files,
+        "num_records": {
+            s: sum(e["files"][s]["records"] for e in entries if s in e["files"]) for s in SPLITS
+        },
+        "episodes": total("counts") | {"per_split": total("episodes_per_split")},
+        "tasks": total("tasks"),
+        "families": total("families"),
+        "statistics": {
+            "actions": _Moments.merge([e["actions"] for e in entries]),
+            "proprio": _Moments.merge([e["proprio"] for e in entries]),
+        },
+        "features": {
+            "views": list(cfg.record.views),
+            "image_size": [h, w],
+            "rgb": "PNG uint8 [H, W, 3] per view",
+            "depth": "PNG uint16 millimetres [H, W] per view, 0 = no return",
+            "K": "float32 [V, 3, 3]",
+            "cam2world": "float32 [V, 4, 4] (OpenCV camera axes, world frame)",
+            "cloud": f"xyz float16 [{cfg.annotate.num_points}, 3], rgb uint8, valid bool",
+            "action_size": ACTION_SIZE,
+            "max_scenes": 2,
+            "families": list(cfg.templates.families),
+        },
+        "tasks_available": list(recorder.task_names),
+        "tokenizer": tokenizer.metadata,
+    }
+    write_json(out / shards.INFO, info)
+    return info
+
+
+def generate(cfg: GenerateConfig, progress: bool = True) -> dict[str, Any]:
+    """Generate (or resume) the dataset in `cfg.out`; return its dataset_info."""
+    out = Path(cfg.out)
+    manifest = shards.load_manifest(out) if cfg.resume else None
+    if cfg.resume and manifest is None and out.exists() and any(out.iterdir()):
+        raise FileExistsError(f"{out}: --resume, but it holds no {shards.MANIFEST}")
+    if manifest is not None:
+        if manifest["config"] != _content_config(cfg):
+            raise ValueError(
+                f"{out}: --resume with a different configuration than the one that started the "
+                "run; use the same config (only --episodes may grow) or --overwrite"
+            )
+    else:
+        prepare_run_dir(out, overwrite=cfg.overwrite, resume=cfg.resume)
+        if cfg.overwrite:  # our own files only: shards, manifest, info, tokenizer
+            for old in [*out.glob("*.array_record"), out / shards.MANIFEST, out / shards.INFO]:
+                old.unlink(missing_ok=True)
+            shutil.rmtree(out / "tokenizer", ignore_errors=True)
+        manifest = {"generator": GENERATOR_VERSION, "config": _content_config(cfg), "shards": []}
+        shards.save_manifest(out, manifest)
+    for stale in out.glob("*.tmp"):  # a shard interrupted mid-write: redone below
+        stale.unlink()
+    recorder = recorder_for(cfg.record)
+    annotator = Annotator(cfg.templates)
+    num_batches = -(-cfg.episodes // cfg.episodes_per_shard)
+    # A batch that was cut short by a smaller --episodes is redone in full (same bytes for the
+    # episodes it had); batches beyond the new count are dropped from the dataset.
+    manifest["shards"] = [e for e in manifest["shards"] if e["indices"] == _span(cfg, e["batch"])]
+    done = {e["batch"] for e in manifest["shards"]}
+    todo = [b for b in range(num_batches) if b not in done]
+    finished = sum(e["indices"][1] - e["indices"][0] for e in manifest["shards"])
+    bar = tqdm(
+        total=cfg.episodes, initial=finished, unit="ep", disable=not progress, desc="generate"
+    )
+    t0, attempted = time.perf_counter(), 0
+    for b in todo:
+        entry = _batch(cfg, recorder, annotator, out, b)
+        manifest["shards"].append(entry)
+        shards.save_manifest(out, manifest)
+        n = entry["indices"][1] - entry["indices"][0]
+        attempted += n
+        bar.update(n)
+        bar.set_postfix(ep_s=f"{attempted / (time.perf_counter() - t0):.2f}", refresh=False)
+    bar.close()
+    return _finish(cfg, recorder, out, manifest)
+
+
+__all__ = ["FAMILIES", "GenerateConfig", "generate", "split_of"]

@@ -1,0 +1,216 @@
+"""The Grain input pipeline: shards of one or more datasets -> global shuffle -> per-process shard
+-> decode + tokenise -> fixed-shape batches -> globally sharded `jax.Array`s.
+
+    loader = Loader(["data/calvin"], "train", LoaderConfig(batch_size=32), tokenizer, mesh)
+    batch = next(loader)          # dict of jax.Arrays sharded over the mesh's batch axes
+    state = loader.get_state()    # JSON-able; loader.set_state(state) resumes exactly
+
+Several datasets are mixed with weights proportional to the square root of their sizes (as the
+public 3D-VLA code does), or with explicit weights. Every field has a fixed shape; what a sample
+lacks is padded and flagged by a mask (`scene_valid`, `has_goal`, `has_box`), never silently
+filled in as if it were data.
+"""
+
+import dataclasses
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import grain
+import jax
+import numpy as np
+from jax.sharding import Mesh
+
+from vla3d_jax import sharding
+from vla3d_jax.data import shards
+from vla3d_jax.data.templates import FAMILIES
+from vla3d_jax.tokenizer import Tokenizer
+
+# Constrained-decoding modes per family (models/decoding.py: FREE 0, BOX 1, ACTIONS 2).
+MODE_FREE, MODE_BOX, MODE_ACTIONS = 0, 1, 2
+FAMILY_MODES = {
+    "localization": MODE_BOX,
+    "key_actions": MODE_ACTIONS,
+    "dense_actions": MODE_ACTIONS,
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class LoaderConfig:
+    """Batching, tokenisation and mixing of the input pipeline."""
+
+    batch_size: int = 32  # global batch (split over JAX processes)
+    max_prompt_tokens: int = 128  # prompt ids per sample (longer prompts are an error)
+    max_answer_tokens: int = 96  # answer ids per sample, eos included
+    max_scenes: int = 2  # <scene> slots per sample
+    families: tuple[str, ...] = ()  # keep only these task families; () = all
+    weights: tuple[float, ...] = ()  # per dataset mixing weights; () = sqrt(size)
+    seed: int = 0  # shuffle seed
+    num_epochs: int | None = None  # None: repeat forever
+    read_threads: int = 4  # Grain read threads (threads, not processes)
+    goal_fields: bool = True  # decode goal images and clouds (off for LLM-only training)
+
+    def __post_init__(self):
+        if self.batch_size < 1:
+            raise ValueError(f"LoaderConfig.batch_size must be >= 1, got {self.batch_size}")
+        unknown = set(self.families) - set(FAMILIES)
+        if unknown:
+            raise ValueError(f"LoaderConfig.families: unknown {sorted(unknown)}")
+
+
+def dataset_info(directory: str | Path) -> dict[str, Any]:
+    path = Path(directory) / shards.INFO
+    if not path.exists():
+        raise shards.ShardError(f"{directory}: no {shards.INFO}; is this a generated dataset?")
+    return json.loads(path.read_text())
+
+
+class _Decode(grain.transforms.Map):
+    """Record bytes -> a dict of fixed-shape numpy arrays (see `Loader`)."""
+
+    def __init__(self, cfg: LoaderConfig, tokenizer: Tokenizer, info: dict[str, Any]):
+        self.cfg, self.tok = cfg, tokenizer
+        feat = info["features"]
+        self.views, (self.h, self.w) = len(feat["views"]), feat["image_size"]
+        self.points = info["config"]["annotate"]["num_points"]
+
+    def map(self, record: bytes) -> dict[str, np.ndarray]:
+        cfg, v, h, w = self.cfg, self.views, self.h, self.w
+        d = shards.decode_sample(record)
+        meta = d["meta"]
+        where = f"record of episode {meta['episode_id']!r} ({meta['family']})"
+        s = cfg.max_scenes
+        if len(d["scenes"]) > s:
+            raise ValueError(f"{where}: {len(d['scenes'])} scenes > max_scenes={s}")
+        out = {
+            "rgb": np.zeros((s, v, h, w, 3), np.uint8),
+            "depth": np.full((s, v, h, w), np.inf, np.float32),
+            "K": np.tile(np.eye(3, dtype=np.float32), (s, v, 1, 1)),
+            "cam2world": np.tile(np.eye(4, dtype=np.float32), (s, v, 1, 1)),
+            "scene_valid": np.zeros(s, bool),
+        }
+        for i, frame in enumerate(d["scenes"]):
+            if frame["rgb"].shape != (v, h, w, 3):
+                raise ValueError(
+                    f"{where}: scene images {frame['rgb'].shape}, expected {(v, h, w, 3)}"
+                )
+            for k in ("rgb", "depth", "K", "cam2world"):
+                out[k][i] = frame[k]
+            out["scene_valid"][i] = True
+        try:
+            p_ids, p_mask = self.tok.encode_batch([meta["prompt"]], cfg.max_prompt_tokens)
+            a_ids, a_mask = self.tok.encode_batch([meta["answer"]], cfg.max_answer_tokens)
+        except ValueError as err:
+            raise ValueError(f"{where}: {err}") from None
+        out |= {
+            "prompt_ids": p_ids[0],
+            "prompt_mask": p_mask[0],
+            "answer_ids": a_ids[0],
+            "answer_mask": a_mask[0],
+            "family": np.int32(FAMILIES.index(meta["family"])),
+            "mode": np.int32(FAMILY_MODES.get(meta["family"], MODE_FREE)),
+            "has_box": np.bool_(meta["target_box"] is not None),
+            "target_box": np.asarray(meta["target_box"] or np.zeros(6), np.float32),
+        }
+        if cfg.goal_fields:
+            out |= self._goal(d["goal"])
+        return out
+
+    def _goal(self, goal: dict | None) -> dict[str, np.ndarray]:
+        v, h, w, n = self.views, self.h, self.w, self.points
+        out = {
+            "has_goal": np.bool_(goal is not None),
+            "goal_rgb": np.zeros((v, h, w, 3), np.uint8),
+            "goal_depth": np.full((v, h, w), np.inf, np.float32),
+        }
+        for key in ("start", "goal"):
+            out[f"{key}_xyz"] = np.zeros((n, 3), np.float32)
+            out[f"{key}_colors"] = np.zeros((n, 3), np.uint8)
+            out[f"{key}_points_valid"] = np.zeros(n, bool)
+        if goal is not None:
+            out["goal_rgb"], out["goal_depth"] = goal["frame"]["rgb"], goal["frame"]["depth"]
+            for key in ("start", "goal"):
+                c = goal[f"{key}_cloud"]
+                out[f"{key}_xyz"] = c["xyz"].astype(np.float32)
+                out[f"{key}_colors"] = c["rgb"]
+                out[f"{key}_points_valid"] = c["valid"]
+        return out
+
+
+class _FamilyFilter(grain.transforms.Filter):
+    def __init__(self, families: tuple[str, ...]):
+        self.families = families
+
+    def filter(self, record: bytes) -> bool:
+        return shards.decode_sample(record)["meta"]["family"] in self.families
+
+
+def make_dataset(
+    directories: Sequence[str | Path], split: str, cfg: LoaderConfig, tokenizer: Tokenizer
+) -> grain.IterDataset:
+    """The per-process Grain dataset of numpy batches (see the module docstring)."""
+    if not directories:
+        raise ValueError("make_dataset: no dataset directories given")
+    infos = [dataset_info(d) for d in directories]
+    first = infos[0]["features"]
+    for d, info in zip(directories, infos, strict=True):
+        f = info["features"]
+        if (f["views"], f["image_size"]) != (first["views"], first["image_size"]):
+            raise ValueError(
+                f"{d}: views {f['views']} at {f['image_size']} differ from {directories[0]}'s "
+                f"{first['views']} at {first['image_size']}; datasets mixed in one batch must match"
+            )
+    parts = []
+    for d in directories:
+        source = grain.sources.ArrayRecordDataSource([str(p) for p in shards.shard_paths(d, split)])
+        parts.append(grain.MapDataset.source(source))
+    sizes = [len(p) for p in parts]
+    if cfg.weights and len(cfg.weights) != len(parts):
+        raise ValueError(
+            f"LoaderConfig.weights: {len(cfg.weights)} weights for {len(parts)} datasets"
+        )
+    weights = list(cfg.weights) if cfg.weights else [math.sqrt(n) for n in sizes]
+    ds = parts[0] if len(parts) == 1 else grain.MapDataset.mix(parts, weights)
+    ds = ds.shuffle(seed=cfg.seed).repeat(cfg.num_epochs)
+    ds = ds[jax.process_index() :: jax.process_count()]
+    if cfg.families:
+        ds = ds.filter(_FamilyFilter(cfg.families))
+    ds = ds.map(_Decode(cfg, tokenizer, infos[0]))
+    per_process = cfg.batch_size // jax.process_count()
+    if per_process * jax.process_count() != cfg.batch_size:
+        raise ValueError(
+            f"LoaderConfig.batch_size {cfg.batch_size} must split evenly over "
+            f"{jax.process_count()} processes"
+        )
+    opts = grain.ReadOptions(num_threads=cfg.read_threads, prefetch_buffer_size=2 * per_process)
+    return ds.to_iter_dataset(opts).batch(per_process, drop_remainder=True)
+
+
+class Loader:
+    """Iterator of globally sharded batches with a checkpointable position."""
+
+    def __init__(
+        self,
+        directories: Sequence[str | Path],
+        split: str,
+        cfg: LoaderConfig,
+        tokenizer: Tokenizer,
+        mesh: Mesh | None = None,
+    ):
+        self.cfg, self.mesh = cfg, mesh
+        self._it = iter(make_dataset(directories, split, cfg, tokenizer))
+
+    def __iter__(self) -> "Loader":
+        return self
+
+    def __next__(self) -> dict[str, Any]:
+        batch = next(self._it)
+        return batch if self.mesh is None else sharding.shard_batch(batch, self.mesh)
+
+    def get_state(self) -> dict[str, Any]:
+        return self._it.get_state()
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        self._it.set_state(state)
