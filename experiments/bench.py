@@ -3,6 +3,7 @@
     python -m experiments.bench env --json runs/bench/env_cpu.json                 # CPU: B=1, 64
     python -m experiments.bench env --batch-sizes 1 64 1024 4096 --json env.json   # on a GPU
     python -m experiments.bench env --help
+    python -m experiments.bench data --config generate_calvin --episodes 256 --json data.json
 
 `env`: the full playtable (or rlbench) scene. For each batch size it times the jit compile, raw
 physics steps/s (`mjx.step`), control steps/s (IK + physics substeps) with and without rendering,
@@ -230,7 +231,82 @@ def _print_env_row(r: dict[str, Any], header: bool) -> None:
     )
 
 
-_BENCHMARKS = {"env": (EnvBench, bench_env)}
+@dataclasses.dataclass(frozen=True)
+class DataBench:
+    """Dataset generation (episodes/s, samples/s) and loader (samples/s) throughput."""
+
+    config: str = "generate_debug"  # a registered GenerateConfig
+    episodes: int = 32  # episodes generated (the first batch also pays the compile)
+    episodes_per_shard: int = 8  # worlds per batch
+    out: str = ""  # where the dataset goes ("": a temporary directory, removed afterwards)
+    loader_batches: int = 20  # batches timed through the Grain loader
+    batch_size: int = 16
+    json: str | None = None  # write the results here
+
+
+def bench_data(cfg: DataBench) -> dict[str, Any]:
+    import shutil
+    import tempfile
+
+    from vla3d_jax import configs
+    from vla3d_jax.data import generate as gen
+    from vla3d_jax.data.generate import GenerateConfig
+    from vla3d_jax.data.pipeline import Loader, LoaderConfig
+    from vla3d_jax.tokenizer import Tokenizer
+
+    out = cfg.out or tempfile.mkdtemp(prefix="bench-data-")
+    base = configs.get_config(cfg.config, GenerateConfig)
+    gcfg = dataclasses.replace(
+        base, out=out, episodes=cfg.episodes, episodes_per_shard=cfg.episodes_per_shard,
+        overwrite=True,
+    )  # fmt: skip
+    times: list[float] = []
+    real = gen._batch
+
+    def timed(*args):
+        t0 = time.perf_counter()
+        entry = real(*args)
+        times.append(time.perf_counter() - t0)
+        return entry
+
+    gen._batch = timed
+    try:
+        info = gen.generate(gcfg, progress=False)
+    finally:
+        gen._batch = real
+    steady = times[1:] or times
+    per_batch = gcfg.episodes_per_shard
+    records = sum(info["num_records"].values())
+    tok = Tokenizer.load(f"{out}/tokenizer")
+    loader = Loader([out], "train", LoaderConfig(batch_size=cfg.batch_size), tok)
+    next(loader)  # start-up
+    t0 = time.perf_counter()
+    for _ in range(cfg.loader_batches):
+        next(loader)
+    loader_s = time.perf_counter() - t0
+    result = {
+        "benchmark": "data",
+        "config": dataclasses.asdict(cfg),
+        "hardware": _hardware(),
+        "image_size": list(gcfg.record.image_size),
+        "views": list(gcfg.record.views),
+        "first_batch_s": times[0],
+        "episodes_per_s": per_batch * len(steady) / sum(steady),
+        "samples_per_s": records / len(times) * len(steady) / sum(steady),
+        "samples_per_episode": records / max(info["episodes"]["kept"], 1),
+        "loader_samples_per_s": cfg.loader_batches * cfg.batch_size / loader_s,
+    }
+    print(
+        f"{'first batch s':>14} {'episodes/s':>11} {'samples/s':>10} {'loader samples/s':>17}\n"
+        f"{result['first_batch_s']:>14.1f} {result['episodes_per_s']:>11.2f} "
+        f"{result['samples_per_s']:>10.1f} {result['loader_samples_per_s']:>17.1f}"
+    )
+    if not cfg.out:
+        shutil.rmtree(out, ignore_errors=True)
+    return result
+
+
+_BENCHMARKS = {"env": (EnvBench, bench_env), "data": (DataBench, bench_data)}
 
 
 def main() -> None:

@@ -1,0 +1,267 @@
+"""The training loop: exact resume, run-directory rules, logs, checkpoints, evaluation, the
+non-finite stop and interruption, on the tiny regression model."""
+
+import json
+import struct
+
+import grain
+import jax
+import numpy as np
+import pytest
+from flax import nnx
+from tensorboardX.proto import event_pb2
+from train_tiny import ArrayIterator, TinyConfig, loss_fn, tiny_optimizer_config
+
+from vla3d_jax import sharding
+from vla3d_jax.train import checkpoint, loop, metrics_log
+from vla3d_jax.train import state as state_lib
+from vla3d_jax.train.optimizer import make_optimizer
+
+MODEL = TinyConfig()
+
+
+@pytest.fixture(scope="module")
+def mesh():
+    return sharding.make_mesh(sharding.MeshConfig(data=4, fsdp=2))
+
+
+def _train(workdir, mesh, num_steps, it=None, **kw):
+    loop_kw = {k: kw.pop(k) for k in list(kw) if k in loop.LoopConfig.__dataclass_fields__}
+    cfg = loop.LoopConfig(
+        **{"num_steps": num_steps, "log_every": 1, "checkpoint_every": 2, "progress": False}
+        | loop_kw
+    )
+    return loop.train(
+        cfg,
+        workdir,
+        model_fn=MODEL.create,
+        optimizer=make_optimizer(tiny_optimizer_config()),
+        loss_fn=loss_fn,
+        train_iter=ArrayIterator() if it is None else it,
+        mesh=mesh,
+        **{"assets": {"dataset": {"mean": [0.5, 1.5]}}} | kw,
+    )
+
+
+def _train_records(workdir):
+    """The last record of every train step (later records supersede earlier ones)."""
+    records = {}
+    for r in metrics_log.read_metrics(workdir):
+        if "loss" in r:
+            records[r["step"]] = {k: v for k, v in r.items() if k != "steps_per_sec"}
+    return records
+
+
+def _params(workdir):
+    return checkpoint.restore_params_only(workdir / loop.CHECKPOINT_DIR)
+
+
+def _assert_trees_equal(a, b):
+    flat_a, flat_b = _flatten(a), _flatten(b)
+    assert flat_a.keys() == flat_b.keys()
+    for k in flat_a:
+        np.testing.assert_array_equal(flat_a[k], flat_b[k], err_msg=k)
+
+
+def _flatten(tree, prefix=""):
+    out = {}
+    for k, v in tree.items():
+        out |= _flatten(v, f"{prefix}/{k}") if isinstance(v, dict) else {f"{prefix}/{k}": v}
+    return out
+
+
+def test_train_two_then_resume_to_four_equals_four_straight(tmp_path, mesh):
+    straight = tmp_path / "straight"
+    final = _train(straight, mesh, 4)
+    resumed = tmp_path / "resumed"
+    _train(resumed, mesh, 2)
+    assert checkpoint.Checkpointer(resumed / loop.CHECKPOINT_DIR).all_steps() == [2]
+    # The checkpoint's rng stream wins over the config's seed on resume.
+    final_resumed = _train(resumed, mesh, 4, resume=True, seed=123)
+
+    assert final_resumed == final and final["loss"] > 0
+    _assert_trees_equal(_params(resumed), _params(straight))
+    assert _train_records(resumed) == _train_records(straight)
+    assert sorted(_train_records(resumed)) == [1, 2, 3, 4]
+    # The checkpoint holds the data position and the run's description.
+    restored = checkpoint.Checkpointer(resumed / loop.CHECKPOINT_DIR)
+    assert restored.all_steps() == [2, 4]
+    assets = checkpoint.restore_assets(resumed / loop.CHECKPOINT_DIR)
+    assert assets["dataset"] == {"mean": [0.5, 1.5]}
+    assert assets["train_loop"]["num_steps"] == 4 and assets["optimizer"]["peak_lr"] == 1e-2
+
+
+def test_resume_with_a_grain_iterator(tmp_path, mesh):
+    source = ArrayIterator()
+    rows = [
+        {k: v[i] for k, v in source.global_batch_at(j).items()} for j in range(4) for i in range(16)
+    ]
+
+    def grain_iter():
+        return iter(grain.MapDataset.source(rows).batch(16).to_iter_dataset())
+
+    _train(tmp_path / "straight", mesh, 4, it=grain_iter())
+    _train(tmp_path / "resumed", mesh, 2, it=grain_iter())
+    it = grain_iter()
+    _train(tmp_path / "resumed", mesh, 4, it=it, resume=True)
+    assert it.get_state() == {"next_index": 4}  # restored to 2, then two more batches
+    _assert_trees_equal(_params(tmp_path / "resumed"), _params(tmp_path / "straight"))
+    # The grain run saw the same data as the in-memory iterator.
+    _train(tmp_path / "memory", mesh, 4)
+    _assert_trees_equal(_params(tmp_path / "memory"), _params(tmp_path / "straight"))
+
+
+def test_run_directory_is_refused_without_resume_or_overwrite(tmp_path, mesh):
+    _train(tmp_path, mesh, 2)
+    with pytest.raises(FileExistsError, match="--resume.*--overwrite"):
+        _train(tmp_path, mesh, 2)
+    # Overwrite starts afresh: old checkpoints and logs are gone, not mixed in.
+    _train(tmp_path, mesh, 1, overwrite=True, checkpoint_every=5)
+    assert checkpoint.Checkpointer(tmp_path / loop.CHECKPOINT_DIR).all_steps() == [1]
+    assert [r["step"] for r in metrics_log.read_metrics(tmp_path)] == [1]
+
+
+def _read_events(path):
+    """Scalars of a TensorBoard event file: TFRecord framing (length, crc, data, crc)."""
+    data, offset, scalars = path.read_bytes(), 0, []
+    while offset < len(data):
+        (length,) = struct.unpack("<Q", data[offset : offset + 8])
+        event = event_pb2.Event.FromString(data[offset + 12 : offset + 12 + length])
+        offset += 12 + length + 4
+        scalars += [(event.step, v.tag, v.simple_value) for v in event.summary.value]
+    return scalars
+
+
+def test_metrics_jsonl_and_tensorboard_are_written(tmp_path, mesh):
+    final = _train(tmp_path, mesh, 3, log_every=2, checkpoint_every=10)
+    records = metrics_log.read_metrics(tmp_path)
+    assert [r["step"] for r in records] == [2, 3]  # every log_every steps, and the last
+    for key in ("loss", "grad_norm", "param_norm", "update_norm", "learning_rate", "mae"):
+        assert all(np.isfinite(r[key]) for r in records), key
+    assert records[-1]["nonfinite"] == 0.0 and records[-1]["loss"] == final["loss"]
+    (events,) = (tmp_path / metrics_log.TENSORBOARD_DIR).glob("events.out.tfevents.*")
+    scalars = _read_events(events)
+    losses = [(step, value) for step, tag, value in scalars if tag == "loss"]
+    assert losses == [(r["step"], pytest.approx(r["loss"], rel=1e-6)) for r in records]
+    assert {tag for _, tag, _ in scalars} >= {"learning_rate", "grad_norm", "steps_per_sec"}
+    # The writer appends: a second writer on the same directory keeps what is there.
+    with metrics_log.MetricsWriter(tmp_path, start_step=3, tensorboard=False) as writer:
+        writer.write(4, {"loss": float("nan")})
+    lines = (tmp_path / metrics_log.METRICS_FILE).read_text().splitlines()
+    assert len(lines) == 3 and json.loads(lines[-1]) == {"step": 4, "loss": None}
+
+
+def test_nonfinite_steps_stop_the_loop(tmp_path, mesh):
+    it = ArrayIterator(nan_from=2)
+    with pytest.raises(loop.NonFiniteError, match="3 consecutive train steps.*after step 2"):
+        _train(tmp_path, mesh, 10, it=it, max_nonfinite=3, log_every=100)
+    records = metrics_log.read_metrics(tmp_path)
+    # Skipped steps are always logged, whatever log_every says.
+    assert [(r["step"], r["nonfinite"], r["loss"]) for r in records] == [
+        (3, 1.0, None),
+        (4, 1.0, None),
+        (5, 1.0, None),
+    ]
+    assert all(r["update_norm"] == 0.0 for r in records)
+
+
+def test_interrupt_saves_a_checkpoint_and_resume_continues_exactly(tmp_path, mesh):
+    _train(tmp_path / "straight", mesh, 4)
+    run = tmp_path / "interrupted"
+    with pytest.raises(KeyboardInterrupt):
+        _train(run, mesh, 4, it=ArrayIterator(interrupt_at=3), checkpoint_every=10)
+    assert checkpoint.Checkpointer(run / loop.CHECKPOINT_DIR).all_steps() == [3]
+    _train(run, mesh, 4, resume=True)
+    _assert_trees_equal(_params(run), _params(tmp_path / "straight"))
+
+
+def test_checkpoints_keep_and_restore_params_only(tmp_path, mesh):
+    final = _train(tmp_path, mesh, 5, checkpoint_every=1, keep=2)
+    ckpt_dir = tmp_path / loop.CHECKPOINT_DIR
+    assert checkpoint.Checkpointer(ckpt_dir).all_steps() == [4, 5]
+    latest, earlier = checkpoint.restore_params_only(ckpt_dir), _params_at(ckpt_dir, 4)
+    assert isinstance(latest["out"]["kernel"], np.ndarray)
+    assert latest["hidden"]["kernel"].shape == (MODEL.d_in, MODEL.d_hidden)
+    assert not np.array_equal(latest["out"]["kernel"], earlier["out"]["kernel"])
+    norm = np.sqrt(sum(np.sum(v.astype(np.float64) ** 2) for v in _flatten(latest).values()))
+    assert norm == pytest.approx(final["param_norm"], rel=1e-5)
+    # Onto a target: sharded as the target says (here FSDP over 2 devices, another layout
+    # than the run's replicated one).
+    fsdp = sharding.MeshConfig(fsdp=2, fsdp_min_size=32)
+    opt = make_optimizer(tiny_optimizer_config())
+    _, abstract, _ = state_lib.abstract_state(MODEL.create, opt, mesh, jax.random.key(0), fsdp)
+    sharded = checkpoint.restore_params_only(ckpt_dir, target=nnx.to_pure_dict(abstract.params))
+    kernel = sharded["hidden"]["kernel"]
+    assert kernel.sharding.spec == jax.sharding.PartitionSpec(None, "fsdp")
+    np.testing.assert_array_equal(kernel, latest["hidden"]["kernel"])
+    with pytest.raises(FileNotFoundError, match=r"no checkpoint at step 1 .*saved: \[4, 5\]"):
+        checkpoint.restore_params_only(ckpt_dir, step=1)
+
+
+def _params_at(ckpt_dir, step):
+    return checkpoint.restore_params_only(ckpt_dir, step=step)
+
+
+def test_assets_round_trip_bytes_and_reject_non_json(tmp_path, mesh):
+    blob = bytes(range(256))
+    _train(tmp_path / "ok", mesh, 1, assets={"tokenizer": checkpoint.encode_bytes(blob)})
+    saved = checkpoint.restore_assets(tmp_path / "ok" / loop.CHECKPOINT_DIR)
+    assert checkpoint.decode_bytes(saved["tokenizer"]) == blob
+    with pytest.raises(TypeError, match="checkpoint assets must be JSON-serialisable"):
+        _train(tmp_path / "bad", mesh, 1, assets={"tokenizer": blob})
+    with pytest.raises(ValueError, match="'optimizer' is reserved"):
+        _train(tmp_path / "reserved", mesh, 1, assets={"optimizer": "adam"})
+
+
+def test_held_out_evaluation_is_logged(tmp_path, mesh):
+    held_out = ArrayIterator(seed=7)
+    batches = [held_out.global_batch_at(i) for i in range(2)]
+    eval_fn = loop.held_out_eval(loss_fn, lambda: iter(batches), mesh)
+    final = _train(tmp_path, mesh, 4, eval_fn=eval_fn, eval_every=2)
+    evals = [r for r in metrics_log.read_metrics(tmp_path) if "eval/loss" in r]
+    assert [r["step"] for r in evals] == [2, 4]
+    assert evals[0]["eval/loss"] != evals[1]["eval/loss"]  # the model moved in between
+    assert final["eval/loss"] == pytest.approx(evals[1]["eval/loss"])
+    assert set(final) >= {"loss", "mae", "eval/loss", "eval/mae"}
+
+
+def test_iterator_without_state_is_refused(tmp_path, mesh):
+    with pytest.raises(TypeError, match="get_state.*lacks get_state, set_state"):
+        _train(tmp_path, mesh, 1, it=iter([{"x": np.zeros((16, 4))}]))
+
+
+def test_loop_config_errors():
+    with pytest.raises(ValueError, match="LoopConfig.max_nonfinite must be >= 1"):
+        loop.LoopConfig(max_nonfinite=0)
+    with pytest.raises(ValueError, match="LoopConfig.eval_every must be >= 0"):
+        loop.LoopConfig(eval_every=-1)
+
+
+class _BytesStateIterator(ArrayIterator):
+    """State as JSON bytes, as Grain's DataLoader iterator gives it."""
+
+    def get_state(self) -> bytes:
+        return json.dumps(super().get_state()).encode()
+
+    def set_state(self, state: bytes) -> None:
+        assert isinstance(state, bytes), type(state)
+        super().set_state(json.loads(state))
+
+
+def test_bytes_iterator_state_round_trips(tmp_path, mesh):
+    _train(tmp_path / "straight", mesh, 3)
+    _train(tmp_path / "resumed", mesh, 2, it=_BytesStateIterator())
+    it = _BytesStateIterator()
+    _train(tmp_path / "resumed", mesh, 3, it=it, resume=True)
+    assert it.get_state() == b'{"index": 3}'
+    _assert_trees_equal(_params(tmp_path / "resumed"), _params(tmp_path / "straight"))
+
+
+def test_empty_iterator_is_an_error(tmp_path, mesh):
+    with pytest.raises(ValueError, match="train_iter yielded no batch"):
+        _train(tmp_path, mesh, 2, it=_Empty())
+
+
+class _Empty(ArrayIterator):
+    def __next__(self):
+        raise StopIteration

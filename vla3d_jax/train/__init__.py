@@ -1,0 +1,1 @@
+"""Training: optimiser and schedule, train state, generic step and loop, checkpoints, logs."""

@@ -1,0 +1,246 @@
+"""The generic training loop every stage runs: a stage supplies a model factory, an optimiser,
+a loss function and a data iterator; the loop owns the run directory, state creation or exact
+resume, logging, evaluation, checkpoints and interruption.
+
+Run directory layout: `checkpoints/<step>/` (Orbax), `metrics.jsonl`, `tensorboard/`.
+
+The data iterator protocol is Grain's: `next(it)` gives this process's slice of the global batch
+(a dict of numpy arrays), `it.get_state()` a JSON-able state (a dict, or JSON bytes) and
+`it.set_state(state)` rewinds to it. States are saved with every checkpoint, so a resumed run
+sees exactly the batches it would have seen.
+"""
+
+import contextlib
+import dataclasses
+import shutil
+import time
+import warnings
+from collections.abc import Callable, Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+from flax import nnx
+from jax.experimental import multihost_utils
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from vla3d_jax import runtime, sharding
+from vla3d_jax.sharding import MeshConfig
+from vla3d_jax.train import checkpoint as ckpt_lib
+from vla3d_jax.train import metrics_log
+from vla3d_jax.train import step as step_lib
+from vla3d_jax.train.optimizer import Optimizer
+from vla3d_jax.train.state import ModelFn, TrainState, abstract_state, state_shardings
+
+CHECKPOINT_DIR = "checkpoints"
+# eval_fn(graphdef, state) -> scalar metrics, logged with the prefix "eval/".
+EvalFn = Callable[[nnx.GraphDef, TrainState], Mapping[str, float]]
+
+
+class NonFiniteError(FloatingPointError):
+    """Raised when too many consecutive train steps had a non-finite loss or gradient."""
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopConfig:
+    num_steps: int = 1000  # train steps (micro-batches) to reach; a resumed run continues to it
+    log_every: int = 10  # write metrics every this many steps (and at the last step)
+    eval_every: int = 0  # run eval_fn every this many steps; 0 = only after the last step
+    checkpoint_every: int = 1000  # save every this many steps (and at the last step)
+    keep: int = 3  # checkpoints kept on disk (the most recent ones)
+    max_nonfinite: int = 10  # stop with NonFiniteError after this many non-finite steps in a row
+    seed: int = 0  # base key of the run: model init and every step's rng derive from it
+    progress: bool = True  # show a tqdm progress bar (process 0)
+    tensorboard: bool = True  # write TensorBoard event files beside metrics.jsonl
+
+    def __post_init__(self):
+        for field in ("num_steps", "log_every", "checkpoint_every", "keep", "max_nonfinite"):
+            if getattr(self, field) < 1:
+                raise ValueError(f"LoopConfig.{field} must be >= 1, got {getattr(self, field)}")
+        if self.eval_every < 0:
+            raise ValueError(f"LoopConfig.eval_every must be >= 0, got {self.eval_every}")
+
+
+def _check_iterator(it: Any) -> None:
+    missing = [m for m in ("__next__", "get_state", "set_state") if not hasattr(it, m)]
+    if missing:
+        raise TypeError(
+            f"train_iter must be an iterator with get_state() and set_state(state) (like "
+            f"grain's DatasetIterator); {type(it).__name__} lacks {', '.join(missing)}"
+        )
+
+
+def _host_int(x: jax.Array) -> int:
+    return int(np.asarray(x.addressable_data(0)))
+
+
+def _prepare(workdir: Path, resume: bool, overwrite: bool) -> None:
+    """Every process checks the directory; process 0 clears our own outputs on overwrite."""
+    runtime.prepare_run_dir(workdir, overwrite=overwrite, resume=resume)
+    if overwrite and not resume and jax.process_index() == 0:
+        for name in (CHECKPOINT_DIR, metrics_log.TENSORBOARD_DIR):
+            shutil.rmtree(workdir / name, ignore_errors=True)
+        (workdir / metrics_log.METRICS_FILE).unlink(missing_ok=True)
+    if jax.process_count() > 1:
+        multihost_utils.sync_global_devices("vla3d_jax.train.loop.prepare")
+
+
+def held_out_eval(
+    loss_fn: step_lib.LossFn,
+    batches: Callable[[], Iterable[Mapping[str, Any]]],
+    mesh: Mesh,
+    seed: int = 0,
+) -> EvalFn:
+    """An `EvalFn` averaging `loss_fn`'s metrics (equal weight per batch) over the held-out
+    batches `batches()` yields (a fresh iterable each call, so every evaluation sees the same
+    data), with a fixed rng per batch index."""
+    jitted: dict[nnx.GraphDef, Callable] = {}
+
+    def eval_fn(graphdef: nnx.GraphDef, state: TrainState) -> dict[str, float]:
+        if graphdef not in jitted:
+            jitted[graphdef] = step_lib.jit_eval_step(
+                step_lib.make_eval_step(graphdef, loss_fn), state_shardings(state), mesh
+            )
+        base = jax.random.key(seed)
+        totals: dict[str, float] = {}
+        count = 0
+        for i, batch in enumerate(batches()):
+            metrics = jitted[graphdef](
+                state, sharding.shard_batch(batch, mesh), jax.random.fold_in(base, i)
+            )
+            for name, value in metrics_log.to_host(metrics).items():
+                totals[name] = totals.get(name, 0.0) + value
+            count += 1
+        if count == 0:
+            raise ValueError("held-out evaluation got no batches from batches()")
+        return {name: total / count for name, total in totals.items()}
+
+    return eval_fn
+
+
+def train(
+    loop_cfg: LoopConfig,
+    workdir: str | Path,
+    *,
+    model_fn: ModelFn,
+    optimizer: Optimizer,
+    loss_fn: step_lib.LossFn,
+    train_iter: Any,
+    mesh: Mesh,
+    assets: Mapping[str, Any] | None = None,
+    eval_fn: EvalFn | None = None,
+    mesh_cfg: MeshConfig | None = None,
+    resume: bool = False,
+    overwrite: bool = False,
+) -> dict[str, float]:
+    """Train to `loop_cfg.num_steps`; return the last step's metrics (and the last eval's).
+
+    `resume` continues from the latest checkpoint in `workdir` if there is one (step,
+    parameters, optimiser state, rng and data iterator state all restored) and else starts
+    fresh; `overwrite` starts fresh in an existing directory, deleting its checkpoints and
+    logs. A directory holding files needs one or the other. On KeyboardInterrupt the current
+    state is checkpointed before the interrupt propagates. If `train_iter` runs out early the
+    run ends there (with a warning), checkpointed as if it were the last step.
+    """
+    _check_iterator(train_iter)
+    workdir = Path(workdir).absolute()
+    _prepare(workdir, resume, overwrite)
+    user_assets = dict(assets or {})
+    for key in ("train_loop", "optimizer"):
+        if key in user_assets:
+            raise ValueError(f"assets key {key!r} is reserved: the loop stores its config there")
+    user_assets |= {
+        "train_loop": dataclasses.asdict(loop_cfg),
+        "optimizer": dataclasses.asdict(optimizer.cfg),
+    }
+
+    replicated = NamedSharding(mesh, P())
+    # One key for model init, one that every step folds its index into; replicated arrays,
+    # so they are valid jit arguments on every process of a multi-host run.
+    init_rng, rng = jax.jit(
+        lambda: tuple(jax.random.split(jax.random.key(loop_cfg.seed))),
+        out_shardings=(replicated, replicated),
+    )()
+    graphdef, abstract, init = abstract_state(model_fn, optimizer, mesh, init_rng, mesh_cfg)
+    train_step = step_lib.jit_train_step(
+        step_lib.make_train_step(graphdef, optimizer, loss_fn), state_shardings(abstract), mesh
+    )
+    with contextlib.ExitStack() as cleanup:  # closes in reverse order, whatever happens
+        checkpoints = cleanup.enter_context(
+            ckpt_lib.Checkpointer(
+                workdir / CHECKPOINT_DIR, save_every=loop_cfg.checkpoint_every, keep=loop_cfg.keep
+            )
+        )
+        if resume and checkpoints.latest_step() is not None:
+            restored = checkpoints.restore(abstract, rng)
+            state, rng = restored.state, restored.rng
+            if restored.data_state is not None:
+                train_iter.set_state(restored.data_state)
+        else:
+            state = init()
+        step = _host_int(state.step)
+        writer = cleanup.enter_context(
+            metrics_log.MetricsWriter(workdir, start_step=step, tensorboard=loop_cfg.tensorboard)
+        )
+        progress = metrics_log.Progress(
+            loop_cfg.num_steps, step, enabled=None if loop_cfg.progress else False
+        )
+        cleanup.callback(progress.close)
+
+        def save(force: bool) -> None:
+            checkpoints.save(state, rng=rng, assets=user_assets, data_state=data_state, force=force)
+
+        final: dict[str, float] = {}
+        data_state = train_iter.get_state()
+        last_log = (step, time.perf_counter())
+        try:
+            batch = None
+            if step < loop_cfg.num_steps:
+                try:
+                    batch = sharding.shard_batch(next(train_iter), mesh)
+                except StopIteration:
+                    raise ValueError(f"train_iter yielded no batch (at step {step})") from None
+            while batch is not None:
+                state, metrics = train_step(state, batch, rng)
+                step += 1
+                data_state = train_iter.get_state()  # matches `state`: the next batch is unread
+                batch = None
+                if step < loop_cfg.num_steps:
+                    try:  # fetch the next batch while the device runs this step
+                        batch = sharding.shard_batch(next(train_iter), mesh)
+                    except StopIteration:
+                        warnings.warn(
+                            f"train_iter ran out after step {step} of {loop_cfg.num_steps}",
+                            stacklevel=2,
+                        )
+                last = batch is None
+                streak = _host_int(state.nonfinite_streak)  # waits for this step
+                if step % loop_cfg.log_every == 0 or last or streak:
+                    now = time.perf_counter()
+                    rate = (step - last_log[0]) / max(now - last_log[1], 1e-9)
+                    last_log = (step, now)
+                    record = writer.write(step, {**metrics, "steps_per_sec": rate})
+                    final = metrics_log.to_host(metrics)
+                    progress.update(step, record["loss"])
+                else:
+                    progress.update(step)
+                if streak >= loop_cfg.max_nonfinite:
+                    raise NonFiniteError(
+                        f"{streak} consecutive train steps had a non-finite loss or gradient "
+                        f"(steps {step - streak + 1}..{step}, updates skipped); the parameters "
+                        f"are those after step {step - streak}. Lower the learning rate, set "
+                        "grad_clip_norm, or check the data."
+                    )
+                eval_due = loop_cfg.eval_every and step % loop_cfg.eval_every == 0
+                if eval_fn is not None and (eval_due or last):
+                    results = dict(eval_fn(graphdef, state))
+                    writer.write(step, results, prefix="eval/")
+                    final |= {f"eval/{k}": float(v) for k, v in results.items()}
+                save(force=last)
+        except KeyboardInterrupt:
+            if not any(x.is_deleted() for x in jax.tree.leaves(state)):
+                save(force=True)  # the Checkpointer's close waits for it to be written
+            raise
+    return final
