@@ -11,10 +11,35 @@ os.environ["XLA_FLAGS"] = (
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import jax  # noqa: E402
+import pytest  # noqa: E402
 
 from vla3d_jax.runtime import enable_compilation_cache  # noqa: E402
 
 enable_compilation_cache()
+
+
+# A tiny generated dataset (2 playtable tasks, 4 episodes, 32x40 views), made once per session by
+# `tiny_dataset` and shared by the data, pretraining and evaluation tests.
+TINY_DATA_ARGS = [
+    "--config", "generate_debug",
+    "--episodes", "4",
+    "--episodes-per-shard", "2",
+    "--record.tasks", "open_drawer", "turn_on_led",
+    "--record.max-steps", "150",
+    "--record.frame-every", "15",
+    "--record.image-size", "32", "40",
+    "--annotate.num-points", "128",
+    "--val-fraction", "0.3",
+]  # fmt: skip
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory):
+    """(directory, dataset_info) of the tiny generated dataset."""
+    from experiments import generate_data
+
+    out = tmp_path_factory.mktemp("tiny_dataset") / "data"
+    return out, generate_data.main([*TINY_DATA_ARGS, "--out", str(out)])
 
 
 def pytest_report_header(config):

@@ -7,6 +7,7 @@ import json
 import jax
 import numpy as np
 import pytest
+from conftest import TINY_DATA_ARGS as ARGS
 
 from experiments import generate_data
 from vla3d_jax.data import generate as gen
@@ -16,28 +17,14 @@ from vla3d_jax.sharding import MeshConfig, make_mesh
 from vla3d_jax.tokenizer import Tokenizer
 from vla3d_jax.tokens import parse_box
 
-ARGS = [
-    "--config", "generate_debug",
-    "--episodes", "4",
-    "--episodes-per-shard", "2",
-    "--record.tasks", "open_drawer", "turn_on_led",
-    "--record.max-steps", "150",
-    "--record.frame-every", "15",
-    "--record.image-size", "32", "40",
-    "--annotate.num-points", "128",
-    "--val-fraction", "0.3",
-]  # fmt: skip
-
 
 def _files(d):
     return {p.name: p.read_bytes() for p in sorted(d.iterdir()) if p.suffix == ".array_record"}
 
 
 @pytest.fixture(scope="module")
-def first(tmp_path_factory):
-    out = tmp_path_factory.mktemp("gen") / "a"
-    info = generate_data.main([*ARGS, "--out", str(out)])
-    return out, info
+def first(tiny_dataset):
+    return tiny_dataset
 
 
 def test_generates_a_dataset(first):
