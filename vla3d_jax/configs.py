@@ -156,3 +156,28 @@ register(
         val_fraction=0.25,
     ),
 )
+
+
+# LLM pretraining (`python -m experiments.pretrain`).
+from vla3d_jax.data.pipeline import LoaderConfig  # noqa: E402
+from vla3d_jax.train.loop import LoopConfig  # noqa: E402
+from vla3d_jax.train.optimizer import OptimizerConfig  # noqa: E402
+from vla3d_jax.train.pretrain import PretrainConfig  # noqa: E402
+
+register("pretrain_small", PretrainConfig(data=("data/calvin",), workdir="runs/pretrain_small"))
+register(
+    "pretrain_small_2d",
+    PretrainConfig(data=("data/calvin",), workdir="runs/pretrain_small_2d", mode="2d"),
+)
+register(
+    "pretrain_debug",
+    PretrainConfig(
+        data=("data/debug",),
+        workdir="runs/pretrain_debug",
+        model="debug",
+        loader=LoaderConfig(batch_size=8, goal_fields=False, read_threads=1),
+        optimizer=OptimizerConfig(peak_lr=3e-3, warmup_steps=5, total_steps=40),
+        loop=LoopConfig(num_steps=40, log_every=5, eval_every=20, checkpoint_every=20),
+        eval_batches=2,
+    ),
+)
