@@ -218,7 +218,8 @@ class VLAConfig:
             if given is not None and given != want:
                 raise ValueError(f"inputs_spec: {name}={given}, but the encoder takes {want}")
         for name, n in (("batch", batch), ("prompt_len", prompt_len), ("answer_len", answer_len)):
-            if not isinstance(n, int) or n < 1:
+            symbolic = name == "batch" and not isinstance(n, int | float)  # jax.export dims
+            if not symbolic and (not isinstance(n, int) or n < 1):
                 raise ValueError(f"inputs_spec: {name} must be an int >= 1, got {n!r}")
         sv = (batch, self.max_scenes, enc.num_views)
         img = (enc.height, enc.width)

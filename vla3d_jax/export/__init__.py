@@ -1,0 +1,1 @@
+"""Inference functions as policies, and the exported (jax.export) artifact."""
