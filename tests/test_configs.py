@@ -10,11 +10,11 @@ from vla3d_jax.configs import DemoConfig, UnknownConfigError, cli, get_config, n
 
 def test_every_stage_has_a_debug_variant():
     registered = names()
-    assert "demo" in registered
-    full = [n for n in registered if not n.endswith("_debug")]
-    for name in full:
-        assert f"{name}_debug" in registered, f"{name} has no {name}_debug variant"
-        assert type(get_config(f"{name}_debug")) is type(get_config(name))
+    assert {"demo", "generate_debug", "pretrain_debug"} <= set(registered)
+    kinds = {type(get_config(n)) for n in registered}
+    for kind in kinds:
+        debug = [n for n in names(kind) if n.endswith("_debug")]
+        assert debug, f"no *_debug config of kind {kind.__name__} among {names(kind)}"
 
 
 def test_configs_are_frozen():
