@@ -11,6 +11,7 @@ TensorBoard logs into --workdir; refuses an existing one unless --resume or --ov
 
 from vla3d_jax import configs
 from vla3d_jax.runtime import enable_compilation_cache
+from vla3d_jax.train.metrics_log import read_metrics
 from vla3d_jax.train.pretrain import PretrainConfig, run_pretrain
 
 
@@ -18,8 +19,15 @@ def main(argv: list[str] | None = None) -> dict:
     cfg = configs.cli(PretrainConfig, argv, default="pretrain_debug")
     enable_compilation_cache()
     final = run_pretrain(cfg)
-    shown = {k: round(v, 4) for k, v in sorted(final.items()) if "loss" in k or "accuracy" in k}
-    print(f"{cfg.workdir}: {shown}")
+    rows = [r for r in read_metrics(cfg.workdir) if "loss" in r]
+    curve = ", ".join(f"{r['step']}: {r['loss']:.3f}" for r in rows[:: max(1, len(rows) // 8)])
+    print(f"training loss by step: {curve}")
+    evals = {k[5:]: round(v, 3) for k, v in sorted(final.items()) if k.startswith("eval/loss")}
+    print(f"held-out loss: {evals}")
+    print(
+        f"token accuracy: train {final.get('accuracy', float('nan')):.3f}, held-out "
+        f"{final.get('eval/accuracy', float('nan')):.3f}; checkpoints in {cfg.workdir}"
+    )
     return final
 
 
