@@ -117,7 +117,9 @@ def test_schema_rejects_bad_fields(episode, change, field):
     elif value == "scaled":
         value = x * 2
     bad = dataclasses.replace(episode, **{key: value})
-    with pytest.raises(SchemaError, match=re.escape(f"episode 'test/push/0000001': field '{field}'")):
+    with pytest.raises(
+        SchemaError, match=re.escape(f"episode 'test/push/0000001': field '{field}'")
+    ):
         bad.validate()
 
 
