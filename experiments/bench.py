@@ -4,6 +4,8 @@
     python -m experiments.bench env --batch-sizes 1 64 1024 4096 --json env.json   # on a GPU
     python -m experiments.bench env --help
     python -m experiments.bench data --config generate_calvin --episodes 256 --json data.json
+    python -m experiments.bench train --json train.json    # small preset on a GPU, debug on CPU
+    python -m experiments.bench infer --json infer.json    # action latency (batch 1), throughput
 
 `env`: the full playtable (or rlbench) scene. For each batch size it times the jit compile, raw
 physics steps/s (`mjx.step`), control steps/s (IK + physics substeps) with and without rendering,
@@ -306,7 +308,14 @@ def bench_data(cfg: DataBench) -> dict[str, Any]:
     return result
 
 
-_BENCHMARKS = {"env": (EnvBench, bench_env), "data": (DataBench, bench_data)}
+from vla3d_jax.bench_model import InferBench, TrainBench, bench_infer, bench_train  # noqa: E402
+
+_BENCHMARKS = {
+    "env": (EnvBench, bench_env),
+    "data": (DataBench, bench_data),
+    "train": (TrainBench, bench_train),
+    "infer": (InferBench, bench_infer),
+}
 
 
 def main() -> None:

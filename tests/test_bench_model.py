@@ -1,0 +1,166 @@
+"""The model benchmarks on the debug preset with tiny sizes: smoke runs of `bench_train` and
+`bench_infer` (keys and finite positive numbers, not timings), the FLOP counter against the
+analytic T5 count, the peak table, config errors, TPU lowering of the benchmarked programs, and
+the PyTorch script's clean exit without torch."""
+
+import builtins
+import dataclasses
+import json
+import math
+import sys
+
+import jax
+import numpy as np
+import pytest
+from flax import nnx
+
+from vla3d_jax import bench_model as bm
+from vla3d_jax.models import t5 as t5_lib
+from vla3d_jax.testing import assert_lowers
+
+TINY = dict(preset="debug", prompt_len=8, warmup=1)
+TRAIN = bm.TrainBench(batch_size=2, answer_len=8, steps=2, **TINY)
+INFER = bm.InferBench(
+    action_units=2, max_len=20, runs=2, throughput_batch=2, num_beams=2, param_dtype="bfloat16",
+    **TINY,
+)  # fmt: skip
+
+
+def _positive(x) -> bool:
+    return isinstance(x, int | float) and math.isfinite(x) and x > 0
+
+
+def test_bench_train_smoke(capsys):
+    r = bm.bench_train(TRAIN)
+    json.dumps(r)  # JSON-able as it is
+    assert r["benchmark"] == "train" and r["hardware"]["backend"] == "cpu"
+    assert r["config"]["preset"] == "debug" and r["config"]["dtype"] == "float32"
+    scene = bm.VLAConfig.debug().num_encoder_tokens  # S * Q = 2 * 4
+    assert r["tokens_per_step"] == {"prompt": 16, "scene": 2 * scene, "answer": 16,
+                                    "total": 32 + 2 * scene}  # fmt: skip
+    for key in ("compile_s", "samples_per_s", "tokens_per_s", "flops_per_step", "flops_per_s",
+                "final_loss", "params", "t5_params"):  # fmt: skip
+        assert _positive(r[key]), (key, r[key])
+    assert set(r["step_s"]) == {"mean_s", "p50_s"}
+    assert all(_positive(v) for v in r["step_s"].values())
+    assert r["tokens_per_s"] == pytest.approx(r["tokens_per_step"]["total"] / r["step_s"]["mean_s"])
+    assert r["t5_params"] < r["params"]  # the encoder and Q-Former come on top
+    # The counted program holds the whole model: more than the T5's analytic matmuls.
+    assert r["flops_per_step"] > r["t5_analytic_flops_per_step"]["total"] > 0
+    assert r["mfu"] is None and r["peak_flops"] is None  # CPU: no peak to compare with
+    assert "tokens/s" in capsys.readouterr().out
+
+
+def test_bench_infer_smoke(capsys):
+    r = bm.bench_infer(INFER)
+    json.dumps(r)
+    assert r["generated_tokens"] == 2 * bm.ACTION_UNIT_TOKENS  # exactly 2 units, then EOS
+    assert "params bfloat16" in r["timing"]  # the weights were cast, and decoding still works
+    assert set(r["latency_b1"]) == {"generate", "encode", "decode", "beam"}
+    for t in r["latency_b1"].values():
+        assert _positive(t["mean_s"]) and _positive(t["p50_s"])
+    assert _positive(r["throughput"]["samples_per_s"]) and r["throughput"]["batch"] == 2
+    assert _positive(r["decode_ms_per_token"])
+    assert set(r["compile_s"]) == {"encode_b1", "greedy_b1", "beam2_b1", "encode_b2", "greedy_b2"}
+    assert "samples/s" in capsys.readouterr().out
+
+
+def test_action_fns_decode_whole_units_and_lower_for_tpu():
+    cfg = bm.VLAConfig.debug()
+    graphdef, params = nnx.split(cfg.create(nnx.Rngs(0)))
+    encode, greedy = bm.make_action_fns(graphdef, cfg, action_units=3, max_len=30)
+    batch = bm.infer_batch(cfg, jax.random.key(1), 2, 8)
+    out = greedy(params, *encode(params, batch))
+    ids = cfg.token_ids()
+    for row in np.asarray(out.ids):
+        assert row[23] == cfg.t5.eos_id and np.sum(row == ids.act_sep) == 2
+        assert np.isin(row[:7], np.concatenate([ids.aloc, ids.arot, ids.gripper])).all()
+
+    abstract = nnx.state(nnx.eval_shape(lambda: cfg.create(nnx.Rngs(0))))
+    spec = {k: v for k, v in cfg.inputs_spec(1, 8, 8).items() if k in batch}
+    assert_lowers(encode, abstract, spec)
+    enc_out = jax.eval_shape(encode, abstract, spec)
+    _, beam = bm.make_action_fns(graphdef, cfg, action_units=3, max_len=30, num_beams=3)
+    for fn in (greedy, beam):
+        assert_lowers(fn, abstract, *enc_out)
+
+
+def test_train_program_lowers_for_tpu():
+    """The benchmarked step on a 2-device mesh (the T5 part: the whole model's loss and
+    gradients are lowered for TPU in test_vla)."""
+    prog = bm.train_program(dataclasses.replace(TRAIN, part="t5", devices=2))
+    assert prog.batch["embeds"].shape == (2, 8 + prog.model.num_encoder_tokens, 32)
+    assert prog.batch["embeds"].sharding.mesh.size == 2
+    assert_lowers(prog.step, prog.state, prog.batch, prog.rng)
+
+
+def test_counted_flops_match_the_analytic_t5_count():
+    """On a T5 whose matmuls dominate, XLA's count of a forward + backward pass is the analytic
+    6*N*tokens + attention count to within a few percent."""
+    cfg = t5_lib.T5Config(
+        vocab_size=512, d_model=128, d_kv=32, num_heads=4, d_ff=512, num_encoder_layers=1,
+        num_decoder_layers=1, dropout_rate=0.0,
+    )  # fmt: skip
+    graphdef, params = nnx.split(cfg.create(nnx.Rngs(0)))
+    b, le, ld = 2, 24, 16
+    x = cfg.fake_inputs(jax.random.key(0), b, le, ld)
+
+    def grads(params):
+        def loss(p):
+            logits = nnx.merge(graphdef, p)(x["input_ids"], x["input_mask"], x["decoder_ids"])
+            return t5_lib.loss(logits, x["targets"], x["target_mask"])[0]
+
+        return jax.grad(loss)(params)
+
+    counted = bm.counted_flops(jax.jit(grads).lower(params).compile())
+    analytic = bm.t5_train_flops(cfg, b, le, ld)
+    assert analytic["total"] == analytic["matmul"] + analytic["attention"]
+    assert 0.97 < counted / analytic["total"] < 1.1, (counted, analytic)
+    with pytest.raises(RuntimeError, match="reports no FLOPs"):
+        bm.counted_flops(jax.jit(lambda a: a).lower(np.zeros(3)).compile())
+
+
+def test_peak_table_and_config_errors():
+    assert bm.peak_flops("NVIDIA H100 80GB HBM3") == 989.5e12
+    assert bm.peak_flops("NVIDIA H100 PCIe") == 756e12
+    assert bm.peak_flops("NVIDIA H200") == 989.5e12
+    assert bm.peak_flops("NVIDIA A100-SXM4-80GB") == 312e12
+    assert bm.peak_flops("cpu") is None and bm.peak_flops("Some New Chip") is None
+
+    r = bm.TrainBench().resolved()  # CPU: the debug preset and its sizes, float32
+    assert (r.preset, r.dtype, r.batch_size, r.prompt_len) == ("debug", "float32", 4, 32)
+    assert bm.TrainBench(preset="small", batch_size=8).resolved().prompt_len == 128
+    with pytest.raises(ValueError, match="preset must be one of"):
+        bm.TrainBench(preset="large")
+    with pytest.raises(ValueError, match="batch_size must be an int >= 1"):
+        bm.TrainBench(batch_size=0)
+    with pytest.raises(ValueError, match="part must be 'vla' or 't5'"):
+        bm.TrainBench(part="qformer")
+    with pytest.raises(ValueError, match="cannot hold 8 action units"):
+        bm.InferBench(max_len=60)
+    with pytest.raises(ValueError, match="param_dtype must name a float dtype, got 'int8'"):
+        bm.InferBench(param_dtype="int8")
+    with pytest.raises(ValueError, match="devices=99"):
+        bm.train_program(dataclasses.replace(TRAIN, devices=99))
+    with pytest.raises(ValueError, match="must split over devices=2"):
+        bm.train_program(dataclasses.replace(TRAIN, batch_size=3, devices=2))
+
+
+def test_torch_script_exits_cleanly_without_torch(monkeypatch, tmp_path):
+    from experiments import torch_t5_bench
+
+    real_import = builtins.__import__
+
+    def no_torch(name, *args, **kwargs):
+        if name.split(".")[0] in ("torch", "transformers"):
+            raise ModuleNotFoundError(f"No module named {name!r}")
+        return real_import(name, *args, **kwargs)
+
+    for name in ("torch", "transformers"):
+        monkeypatch.delitem(sys.modules, name, raising=False)
+    monkeypatch.setattr(builtins, "__import__", no_torch)
+    out = tmp_path / "torch.json"
+    with pytest.raises(SystemExit) as exit_info:
+        torch_t5_bench.main(["--preset", "debug", "--json", str(out)])
+    assert "not installed" in str(exit_info.value.code)
+    assert not out.exists()
