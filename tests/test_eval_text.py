@@ -131,6 +131,13 @@ def test_python_backend_reports_meteor_unavailable():
 
 
 def test_missing_java_or_package_gives_reasons_not_numbers(monkeypatch):
+    real_find_spec = text.importlib.util.find_spec
+    # Whether or not the [eval] extra is installed here: pretend it is, with no Java.
+    monkeypatch.setattr(
+        text.importlib.util,
+        "find_spec",
+        lambda name: object() if name == "pycocoevalcap" else real_find_spec(name),
+    )
     monkeypatch.setattr(text.shutil, "which", lambda name: None)
     result = text.coco_caption_scores(["a cup"], ["a cup"])
     assert result.scores == {} and set(result.unavailable) == set(text.COCO_NAMES)
@@ -139,7 +146,6 @@ def test_missing_java_or_package_gives_reasons_not_numbers(monkeypatch):
     assert auto.backend == "python" and "Java" in auto.unavailable["METEOR"]
     assert auto["BLEU-1"] == pytest.approx(100.0)
 
-    real_find_spec = text.importlib.util.find_spec
     monkeypatch.setattr(
         text.importlib.util,
         "find_spec",
