@@ -65,3 +65,25 @@ def test_offline_evaluation_scores_every_family(run):
         if fam in results:
             assert results[fam]["parse_failures"] == 0
     assert "| family | n | BLEU-1" in report["table"]
+
+
+def test_export_from_checkpoint_runs(run, tiny_dataset, tmp_path):
+    from experiments import export
+    from vla3d_jax.data.pipeline import dataset_info
+    from vla3d_jax.export.artifact import load_exported
+
+    workdir, _, _ = run
+    out = tmp_path / "artifact"
+    args = ["--checkpoint", str(workdir), "--out", str(out), "--policy.max-units", "2"]
+    manifest = export.main([*args, "--policy.max-prompt-tokens", "48"])
+    h, w = dataset_info(tiny_dataset[0])["features"]["image_size"]
+    assert [s["shape"] for s in manifest["inputs"] if s["name"] == "rgb/front"] == [["b", h, w, 3]]
+    rng = np.random.default_rng(0)
+    obs = {}
+    for v in manifest["views"]:
+        obs[f"rgb/{v}"] = rng.integers(0, 256, (1, h, w, 3)).astype(np.uint8)
+        obs[f"depth/{v}"] = np.full((1, h, w), 0.8, np.float32)
+        obs[f"K/{v}"] = np.array([[[w, 0, w / 2], [0, w, h / 2], [0, 0, 1]]], np.float32)
+        obs[f"cam2world/{v}"] = np.eye(4, dtype=np.float32)[None]
+    actions, valid = load_exported(out)(obs, ["pull the handle to open the drawer"])
+    assert np.asarray(actions).shape == (1, 2, 7) and np.isfinite(np.asarray(actions)).all()
