@@ -19,7 +19,6 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import dataclasses
-import platform
 import time
 from collections.abc import Callable
 from typing import Any
@@ -28,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import tyro
 
-from vla3d_jax.runtime import enable_compilation_cache, write_json
+from vla3d_jax.runtime import enable_compilation_cache, hardware, write_json
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,16 +48,7 @@ class EnvBench:
     json: str | None = None  # write the results here
 
 
-def _hardware() -> dict[str, Any]:
-    dev = jax.devices()[0]
-    return {
-        "backend": jax.default_backend(),
-        "device": getattr(dev, "device_kind", str(dev)),
-        "device_count": jax.device_count(),
-        "cpu_count": os.cpu_count(),
-        "processor": platform.processor() or platform.machine(),
-        "jax": jax.__version__,
-    }
+_hardware = hardware
 
 
 def _time(fn: Callable, *args, repeats: int) -> tuple[float, float]:

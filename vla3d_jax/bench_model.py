@@ -9,8 +9,6 @@ with the persistent compilation cache warm they are cache loads.
 """
 
 import dataclasses
-import os
-import platform
 import time
 from collections.abc import Callable
 from typing import Any
@@ -20,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from vla3d_jax import sharding
+from vla3d_jax import runtime, sharding
 from vla3d_jax.models import decoding
 from vla3d_jax.models import t5 as t5_lib
 from vla3d_jax.models import vla as vla_lib
@@ -55,17 +53,7 @@ _POSITIVE = (
 ACTION_UNIT_TOKENS = 8  # <aloc>x3 <arot>x3 <gripper> and the <ACT_SEP> (or EOS) after it
 
 
-def hardware() -> dict[str, Any]:
-    """What a result ran on (the same fields as the env / data benchmarks report)."""
-    dev = jax.devices()[0]
-    return {
-        "backend": jax.default_backend(),
-        "device": getattr(dev, "device_kind", str(dev)),
-        "device_count": jax.device_count(),
-        "cpu_count": os.cpu_count(),
-        "processor": platform.processor() or platform.machine(),
-        "jax": jax.__version__,
-    }
+hardware = runtime.hardware  # re-exported: every benchmark reports the same fields
 
 
 def peak_flops(device_kind: str) -> float | None:

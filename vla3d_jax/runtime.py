@@ -1,8 +1,11 @@
-"""Process-level JAX set-up shared by entry points and tests (compilation cache)."""
+"""Process-level set-up shared by entry points and tests: compilation cache, run directories,
+atomic JSON, and the hardware a benchmark ran on."""
 
 import json
 import os
+import platform
 from pathlib import Path
+from typing import Any
 
 import jax
 
@@ -49,3 +52,16 @@ def write_json(path: str | os.PathLike, payload: object) -> Path:
     tmp.write_text(json.dumps(payload, indent=2, sort_keys=True) + "\n")
     tmp.replace(path)
     return path
+
+
+def hardware() -> dict[str, Any]:
+    """What a benchmark ran on: backend, device kind and count, host cores, JAX version."""
+    dev = jax.devices()[0]
+    return {
+        "backend": jax.default_backend(),
+        "device": getattr(dev, "device_kind", str(dev)),
+        "device_count": jax.device_count(),
+        "cpu_count": os.cpu_count(),
+        "processor": platform.processor() or platform.machine(),
+        "jax": jax.__version__,
+    }
