@@ -42,5 +42,16 @@ def tiny_dataset(tmp_path_factory):
     return out, generate_data.main([*TINY_DATA_ARGS, "--out", str(out)])
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """Drop in-memory compiled programs after each test module: one process runs the whole suite,
+    and MJX programs are large (the persistent cache makes a later recompile a quick load)."""
+    yield
+    import gc
+
+    jax.clear_caches()
+    gc.collect()
+
+
 def pytest_report_header(config):
     return f"jax {jax.__version__}, devices: {jax.device_count()} x {jax.devices()[0].platform}"
