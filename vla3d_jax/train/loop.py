@@ -96,20 +96,27 @@ def held_out_eval(
     """An `EvalFn` averaging `loss_fn`'s metrics (equal weight per batch) over the held-out
     batches `batches()` yields (a fresh iterable each call, so every evaluation sees the same
     data), with a fixed rng per batch index."""
-    jitted: dict[nnx.GraphDef, Callable] = {}
+    # Keyed by identity: a run passes the same graphdef every time, and graphdefs of models
+    # holding lists in their attributes (e.g. conv padding) are not hashable.
+    jitted: list[tuple[nnx.GraphDef, Callable]] = []
+
+    def step_for(graphdef: nnx.GraphDef, state: TrainState) -> Callable:
+        for known, fn in jitted:
+            if known is graphdef:
+                return fn
+        fn = step_lib.jit_eval_step(
+            step_lib.make_eval_step(graphdef, loss_fn), state_shardings(state), mesh
+        )
+        jitted.append((graphdef, fn))
+        return fn
 
     def eval_fn(graphdef: nnx.GraphDef, state: TrainState) -> dict[str, float]:
-        if graphdef not in jitted:
-            jitted[graphdef] = step_lib.jit_eval_step(
-                step_lib.make_eval_step(graphdef, loss_fn), state_shardings(state), mesh
-            )
+        step = step_for(graphdef, state)
         base = jax.random.key(seed)
         totals: dict[str, float] = {}
         count = 0
         for i, batch in enumerate(batches()):
-            metrics = jitted[graphdef](
-                state, sharding.shard_batch(batch, mesh), jax.random.fold_in(base, i)
-            )
+            metrics = step(state, sharding.shard_batch(batch, mesh), jax.random.fold_in(base, i))
             for name, value in metrics_log.to_host(metrics).items():
                 totals[name] = totals.get(name, 0.0) + value
             count += 1
