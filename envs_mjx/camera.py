@@ -9,15 +9,19 @@ it jits, vmaps over worlds and lowers for CPU, GPU and TPU. Outputs follow `vla3
     render = jax.jit(functools.partial(render_batch, camera, mjx_model))
     out = render(data)  # rgb [B, V, H, W, 3] uint8, depth, seg [B, V, H, W], K, cam2world
 
-Two casters (`CameraConfig.backend`), tested to agree (identical segmentation):
+Three casters (`CameraConfig.backend`; "auto", the default, picks "fused" on CPU and "flat"
+elsewhere), tested to agree (identical segmentation):
 
-* "fused" (default): mjx.ray's intersection tests, rewritten to run one geom at a time over a
+* "fused": mjx.ray's intersection tests, rewritten to run one geom at a time over a
   whole tile of pixels as flat arrays (XLA fuses them into vectorised loops), with each geom
   skipped (`lax.cond`) in tiles its bounding sphere misses, so a pixel pays for the geoms near it
   rather than for the scene. Meshes get their face normals. The skip needs an unbatched world:
   under `jax.vmap` the cond becomes a select that computes every geom. On CPU, `render_batch`
   (one world after another) is about 4x faster than vmapping `render`, and over 10x faster than
   "mjx" on the test scene.
+* "flat": the same tests with the loop over geoms unrolled and nothing culled, whole views at
+  once: on a GPU XLA fuses them into one kernel per view that keeps the nearest hit in registers,
+  where the scan reads and writes the running result once per geom.
 * "mjx": `mjx.ray` vmapped over pixels, the reference. It cannot say which mesh triangle it hit,
   so meshes are shaded as if they faced the camera.
 
@@ -64,6 +68,7 @@ _RAY_TYPES = frozenset(
 )
 _DEFAULT_GEOM_RGBA = (0.5, 0.5, 0.5, 1.0)  # MuJoCo's default geom rgba: the material's wins
 _SHOWN, _HIDDEN = 0, mujoco.mjNGROUP - 1  # geom groups the camera's ray casts use internally
+BACKENDS = ("auto", "fused", "flat", "mjx")
 _RAY_GEOMGROUP = tuple(int(g == _SHOWN) for g in range(mujoco.mjNGROUP))
 
 
@@ -80,7 +85,10 @@ class CameraConfig:
     jitter_pos: float = 0.01  # sample_jitter: max camera offset per axis, metres
     jitter_rot_deg: float = 2.0  # sample_jitter: max rotation per axis (rotation vector), degrees
     hide_unsupported: bool = False  # hide visible cylinders etc. instead of raising
-    backend: str = "fused"  # "fused": our per-geom tests over image tiles; "mjx": mjx.ray per pixel
+    # "auto": "fused" on CPU, "flat" on accelerators; "fused": our per-geom tests over culled
+    # image tiles (a scan over geoms); "flat": the same tests unrolled over every geom, whole
+    # views at once (one kernel on a GPU); "mjx": mjx.ray per pixel
+    backend: str = "auto"
     tile: int = 16  # side of the square pixel tiles geoms are culled against; 0: whole views
 
     def __post_init__(self):
@@ -100,8 +108,8 @@ class CameraConfig:
             )
         if len(self.background) != 3:
             raise ValueError(f"background must be an RGB triple, got {self.background}")
-        if self.backend not in ("fused", "mjx"):
-            raise ValueError(f"backend must be 'fused' or 'mjx', got {self.backend!r}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
         if self.tile < 0:
             raise ValueError(f"tile must be >= 0 (0: one tile per view), got {self.tile}")
         if self.jitter_pos < 0 or self.jitter_rot_deg < 0:
@@ -424,15 +432,8 @@ def _in_tile(centre: jax.Array, radius: jax.Array, bounds: jax.Array) -> jax.Arr
     return inside
 
 
-def _cast_fused(camera: Camera, m: mjx.Model, d: mjx.Data, pnt, rot, vec, bounds):
-    """The same tests as mjx.ray, one geom per step of a scan over the visible geoms of each
-    type, each step over the whole tile in [P] arrays that XLA fuses into a few vectorised loops.
-    A geom whose bounding sphere misses the tile's frustum is skipped (`lax.cond`), so a pixel
-    pays for the geoms near it, not for the scene; under vmap the skip becomes a select."""
-    vec_c = [vec[0], vec[1], vec[2]]
-    shape = vec.shape[1:]
-    dist, geom = jnp.full(shape, jnp.inf, vec.dtype), jnp.full(shape, -1, jnp.int32)
-    carry = (dist, geom, [jnp.zeros(shape, vec.dtype)] * 3)
+def _geom_groups(camera: Camera, m: mjx.Model, d: mjx.Data):
+    """The visible geoms by type: (kind, ids, per-geom arrays (id, xmat, xpos, size[, tri]))."""
     visible = np.flatnonzero(camera.visible)
     for kind in map(int, np.unique(camera.geom_type[visible])):
         ids = visible[camera.geom_type[visible] == kind]
@@ -441,32 +442,66 @@ def _cast_fused(camera: Camera, m: mjx.Model, d: mjx.Data, pnt, rot, vec, bounds
             tri = np.zeros((len(ids), max(len(camera.triangles[g]) for g in ids), 3, 3), np.float32)
             for i, g in enumerate(ids):
                 tri[i, : len(camera.triangles[g])] = camera.triangles[g]
-        pos, size = d.geom_xpos[ids], m.geom_size[ids]
-        keep = _in_tile((pos - pnt) @ rot, _bound(kind, size, tri), bounds)
+        xs = (ids.astype(np.int32), d.geom_xmat[ids], d.geom_xpos[ids], m.geom_size[ids])
+        yield kind, tri, xs + (() if tri is None else (tri,))
 
-        def hit(carry, x, kind=kind):
-            (dist, geom, normal), (g, rot_g, pos_g, size_g) = carry, x[:4]
-            p = rot_g.T @ (pnt - pos_g)  # the ray origin in the geom frame
-            v = [sum(rot_g[j, i] * vec_c[j] for j in range(3)) for i in range(3)]
-            if kind == _G.mjGEOM_MESH:
-                t, local = _hit_mesh(x[4], p, v)
-            else:
-                t, local = _hit_primitive(kind, size_g, p, v)
-            take = t < dist
-            world = [sum(rot_g[i, j] * local[j] for j in range(3)) for i in range(3)]
-            normal = [jnp.where(take, w, n) for w, n in zip(world, normal, strict=True)]
-            return jnp.where(take, t, dist), jnp.where(take, g, geom), normal
 
-        def step(carry, x, hit=hit):
-            return jax.lax.cond(x[-1], lambda c: hit(c, x), lambda c: c, carry), None
+def _hit(kind: int, pnt, vec_c, carry, x):
+    """Carry (distance, geom id, world normal) after testing the rays against one geom `x`."""
+    (dist, geom, normal), (g, rot_g, pos_g, size_g) = carry, x[:4]
+    p = rot_g.T @ (pnt - pos_g)  # the ray origin in the geom frame
+    v = [sum(rot_g[j, i] * vec_c[j] for j in range(3)) for i in range(3)]
+    if kind == _G.mjGEOM_MESH:
+        t, local = _hit_mesh(x[4], p, v)
+    else:
+        t, local = _hit_primitive(kind, size_g, p, v)
+    take = t < dist
+    world = [sum(rot_g[i, j] * local[j] for j in range(3)) for i in range(3)]
+    normal = [jnp.where(take, w, n) for w, n in zip(world, normal, strict=True)]
+    return jnp.where(take, t, dist), jnp.where(take, g, geom), normal
 
-        xs = (ids, d.geom_xmat[ids], pos, size) + (() if tri is None else (tri,)) + (keep,)
-        carry, _ = jax.lax.scan(step, carry, xs)
+
+def _empty(vec: jax.Array):
+    shape = vec.shape[1:]
+    zero = jnp.zeros(shape, vec.dtype)
+    return jnp.full(shape, jnp.inf, vec.dtype), jnp.full(shape, -1, jnp.int32), [zero] * 3
+
+
+def _cast_fused(camera: Camera, m: mjx.Model, d: mjx.Data, pnt, rot, vec, bounds):
+    """The same tests as mjx.ray, one geom per step of a scan over the visible geoms of each
+    type, each step over the whole tile in [P] arrays that XLA fuses into a few vectorised loops.
+    A geom whose bounding sphere misses the tile's frustum is skipped (`lax.cond`), so a pixel
+    pays for the geoms near it, not for the scene; under vmap the skip becomes a select."""
+    vec_c = [vec[0], vec[1], vec[2]]
+    carry = _empty(vec)
+    for kind, tri, xs in _geom_groups(camera, m, d):
+        keep = _in_tile((xs[2] - pnt) @ rot, _bound(kind, xs[3], tri), bounds)
+
+        def step(carry, x, kind=kind):
+            hit = lambda c: _hit(kind, pnt, vec_c, c, x)  # noqa: E731
+            return jax.lax.cond(x[-1], hit, lambda c: c, carry), None
+
+        carry, _ = jax.lax.scan(step, carry, xs + (keep,))
     dist, geom, normal = carry
     return dist, geom, jnp.stack(normal)
 
 
-_CASTERS = {"fused": _cast_fused, "mjx": _cast_mjx}
+def _cast_flat(camera: Camera, m: mjx.Model, d: mjx.Data, pnt, rot, vec, bounds):
+    """The fused caster's tests with the loop over geoms unrolled and nothing culled: every pixel
+    tests every visible geom in one elementwise program, which XLA fuses into one kernel that
+    keeps the running nearest hit in registers (on a GPU the scan's per-geom passes over memory
+    are what cost, not the arithmetic)."""
+    del rot, bounds
+    vec_c = [vec[0], vec[1], vec[2]]
+    carry = _empty(vec)
+    for kind, _, xs in _geom_groups(camera, m, d):
+        for i in range(len(xs[0])):
+            carry = _hit(kind, pnt, vec_c, carry, tuple(x[i] for x in xs))
+    dist, geom, normal = carry
+    return dist, geom, jnp.stack(normal)
+
+
+_CASTERS = {"fused": _cast_fused, "flat": _cast_flat, "mjx": _cast_mjx}
 
 
 # ---------------------------------------------------------------------------------- rendering
@@ -504,7 +539,8 @@ def render(
         cam2world = cam2world @ jitter
     origin, rotation = cam2world[:, :3, 3], cam2world[:, :3, :3]
     light = -np.asarray(cfg.light_dir, np.float32) / np.linalg.norm(cfg.light_dir)
-    cast = _CASTERS[cfg.backend]
+    backend = resolve_backend(cfg.backend)
+    cast = _CASTERS[backend]
 
     def tile(x):  # one tile of one view -> distance, geom id, brightness [P]
         view, directions, bounds = x
@@ -516,14 +552,19 @@ def render(
         cos = cos / jnp.maximum(jnp.linalg.norm(normal, axis=0), _TINY)
         return dist, geom, cfg.ambient + cfg.diffuse * jnp.maximum(cos, 0.0)
 
-    num_tiles, pixels = camera.tile_directions.shape[1], camera.tile_directions.shape[-1]
-    xs = (
-        np.repeat(np.arange(views), num_tiles),
-        camera.tile_directions.reshape(-1, 3, pixels),
-        camera.tile_bounds.reshape(-1, 4),
-    )
-    # Tiles one after another: on CPU a tile's arrays stay in cache and culling skips real work.
-    dist, geom, shade = (_untile(camera, x) for x in jax.lax.map(tile, xs))
+    if backend == "flat":  # whole views side by side: one program over every pixel
+        rays = camera.directions.reshape(views, -1, 3).transpose(0, 2, 1)
+        out = jax.vmap(tile)((np.arange(views), rays, np.zeros((views, 4), np.float32)))
+        dist, geom, shade = (x.reshape(views, cfg.height, cfg.width) for x in out)
+    else:
+        num_tiles, pixels = camera.tile_directions.shape[1], camera.tile_directions.shape[-1]
+        xs = (
+            np.repeat(np.arange(views), num_tiles),
+            camera.tile_directions.reshape(-1, 3, pixels),
+            camera.tile_bounds.reshape(-1, 4),
+        )
+        # Tiles one after another: on CPU a tile's arrays stay in cache and culling skips work.
+        dist, geom, shade = (_untile(camera, x) for x in jax.lax.map(tile, xs))
     missed = geom < 0
     geom = jnp.maximum(geom, 0)
     colour = jnp.asarray(rgba)[geom, :3] * shade[..., None]
@@ -535,6 +576,14 @@ def render(
         "K": jnp.asarray(camera.K),
         "cam2world": cam2world.astype(jnp.float32),
     }
+
+
+def resolve_backend(backend: str) -> str:
+    """The caster "auto" stands for on the default JAX backend: "fused" on CPU (culled tiles
+    stay in cache), "flat" elsewhere (one fused kernel per view on a GPU or TPU)."""
+    if backend != "auto":
+        return backend
+    return "fused" if jax.default_backend() == "cpu" else "flat"
 
 
 def _untile(camera: Camera, x: jax.Array) -> jax.Array:

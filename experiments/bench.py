@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import tyro
 
+from envs_mjx.camera import resolve_backend
 from vla3d_jax.runtime import enable_compilation_cache, hardware, write_json
 
 
@@ -40,7 +41,7 @@ class EnvBench:
     repeats: int = 3  # timed calls per measurement; the best is reported
     height: int = 128  # image rows per view
     width: int = 128  # image columns per view
-    camera_backend: str = "fused"  # the camera's caster: "fused" (default) or "mjx" (mjx.ray)
+    camera_backend: str = "auto"  # caster: "auto" (fused on CPU, else flat), "fused", "flat", "mjx"
     camera_tile: int = 16  # pixel tile side the fused caster culls geoms against (0: whole view)
     parts: tuple[str, ...] = ("physics", "control", "control_render", "render")  # what to time
     gl: bool = True  # also time mujoco.Renderer (needs EGL; MUJOCO_GL=egl is set for it)
@@ -181,6 +182,7 @@ def bench_env(cfg: EnvBench) -> dict[str, Any]:
     return {
         "benchmark": "env",
         "config": dataclasses.asdict(cfg),
+        "camera_backend": resolve_backend(cfg.camera_backend),
         "hardware": _hardware(),
         "scene": {
             "name": cfg.scene,

@@ -7,6 +7,7 @@ what is missing; set VLA3D_JAX_SKIP_GL=1 to skip it instead.
 
 import copy
 import ctypes.util
+import dataclasses
 import functools
 import os
 import subprocess
@@ -383,12 +384,12 @@ def test_jitter(scene, batch, render_one):
 
 
 def test_backends_and_tiles_agree(scene, batch):
-    """mjx.ray per pixel, and our tiled caster with padding (tile 16 does not divide 40) or one
-    tile per view, see the same scene at an odd image size."""
+    """mjx.ray per pixel, our tiled caster with padding (tile 16 does not divide 40) or one
+    tile per view, and the unrolled flat caster see the same scene at an odd image size."""
     m, mx, _, _ = scene
     _, data, _ = batch
     outs = []
-    for backend, tile in (("mjx", 0), ("fused", 16), ("fused", 0)):
+    for backend, tile in (("mjx", 0), ("fused", 16), ("fused", 0), ("flat", 16)):
         cfg = cam.CameraConfig(cameras=VIEWS, height=24, width=40, backend=backend, tile=tile)
         render = jax.jit(functools.partial(cam.render_batch, cfg.create(m), mx))
         outs.append(jax.tree.map(np.asarray, render(data)))
@@ -408,6 +409,15 @@ def test_lowers_for_tpu(scene, batch):
         functools.partial(cam.render_batch, camera, mx), data, camera.geom_rgba[:, :3], jitter
     )
     assert_lowers(jax.vmap(functools.partial(cam.render, camera, mx)), data)
+    flat = dataclasses.replace(camera.cfg, backend="flat").create(scene[0])
+    assert_lowers(jax.vmap(functools.partial(cam.render, flat, mx)), data)
+
+
+def test_auto_backend_resolves_by_platform():
+    assert cam.resolve_backend("auto") == ("fused" if jax.default_backend() == "cpu" else "flat")
+    assert cam.resolve_backend("mjx") == "mjx"
+    with pytest.raises(ValueError, match="backend must be one of"):
+        cam.CameraConfig(backend="opengl")
 
 
 def test_model_without_materials():
@@ -421,7 +431,7 @@ def test_model_without_materials():
     d = mujoco.MjData(m)
     mujoco.mj_forward(m, d)
     mx, d = mjx.put_model(m, impl="jax"), mjx.put_data(m, d, impl="jax")
-    for backend in ("mjx", "fused"):
+    for backend in ("mjx", "fused", "flat"):
         camera = cam.CameraConfig(cameras=("top",), height=8, width=8, backend=backend).create(m)
         out = jax.jit(functools.partial(cam.render, camera, mx))(d)
         assert (np.asarray(out["seg"]) == 1).all()
