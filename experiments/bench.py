@@ -6,6 +6,7 @@
     python -m experiments.bench data --config generate_calvin --episodes 256 --json data.json
     python -m experiments.bench train --json train.json    # small preset on a GPU, debug on CPU
     python -m experiments.bench infer --json infer.json    # action latency (batch 1), throughput
+    python -m experiments.bench diffusion --json diffusion.json  # train images/s, DDIM latency
 
 `env`: the full playtable (or rlbench) scene. For each batch size it times the jit compile, raw
 physics steps/s (`mjx.step`), control steps/s (IK + physics substeps) with and without rendering,
@@ -300,6 +301,7 @@ def bench_data(cfg: DataBench) -> dict[str, Any]:
     return result
 
 
+from vla3d_jax.bench_diffusion import DiffusionBench, bench_diffusion  # noqa: E402
 from vla3d_jax.bench_model import InferBench, TrainBench, bench_infer, bench_train  # noqa: E402
 
 _BENCHMARKS = {
@@ -307,6 +309,7 @@ _BENCHMARKS = {
     "data": (DataBench, bench_data),
     "train": (TrainBench, bench_train),
     "infer": (InferBench, bench_infer),
+    "diffusion": (DiffusionBench, bench_diffusion),
 }
 
 

@@ -5,6 +5,8 @@
     python -m experiments.evaluate --suite calvin --policy bc --out runs/eval/calvin_bc \
         --bc.demos 512 --bc.steps 2000                     # trains the BC baseline first
     python -m experiments.evaluate --suite rlbench --policy checkpoint --checkpoint DIR --out DIR
+    python -m experiments.evaluate --suite calvin --policy world_model --checkpoint ALIGN_DIR \
+        --out DIR [--no-imagine-goal]         # the aligned world model, with / without its goal
     python -m experiments.evaluate --suite offline --checkpoint DIR --out DIR   # per family
     python -m experiments.evaluate --suite calvin --policy expert --chains 8 --length 2 \
         --out runs/eval/debug --overwrite                  # a debug size: minutes on CPU
@@ -29,6 +31,7 @@ from tqdm import tqdm
 from vla3d_jax.eval import baselines, protocol
 from vla3d_jax.eval.offline import OfflineConfig
 from vla3d_jax.export.policy import PolicyConfig
+from vla3d_jax.infer import WorldModelConfig
 from vla3d_jax.runtime import enable_compilation_cache, prepare_run_dir, write_json
 
 
@@ -37,8 +40,9 @@ class Evaluate:
     """Batched closed-loop evaluation of one policy on one suite."""
 
     suite: Literal["calvin", "rlbench", "offline"] = "calvin"  # offline: held-out samples
-    policy: Literal["expert", "random", "bc", "checkpoint"] = "expert"
-    checkpoint: str | None = None  # --policy checkpoint: the trained VLA model's directory
+    policy: Literal["expert", "random", "bc", "checkpoint", "world_model"] = "expert"
+    # --policy checkpoint: the trained VLA model's directory; world_model: an alignment run's
+    checkpoint: str | None = None
     out: str = "runs/eval"  # output directory (refused when not empty, unless --overwrite)
     chains: int = 1000  # calvin: chains
     length: int = 5  # calvin: subtasks per chain
@@ -55,11 +59,13 @@ class Evaluate:
     bc_seed: int = 0  # --policy bc: seed of the recorded demonstrations and of training
     vla: PolicyConfig = PolicyConfig()  # --policy checkpoint: how the VLA model acts
     offline: OfflineConfig = OfflineConfig(checkpoint="")  # --suite offline: samples, decoding
+    imagine_goal: bool = True  # --policy world_model: act towards the imagined goal scene
+    world_model: WorldModelConfig = WorldModelConfig()  # --policy world_model: decoding, sampling
     overwrite: bool = False
 
     def __post_init__(self):
-        if self.policy == "checkpoint" and not self.checkpoint:
-            raise ValueError("--policy checkpoint needs --checkpoint DIR")
+        if self.policy in ("checkpoint", "world_model") and not self.checkpoint:
+            raise ValueError(f"--policy {self.policy} needs --checkpoint DIR")
         if self.suite == "offline" and not self.checkpoint:
             raise ValueError("--suite offline needs --checkpoint DIR (a pretraining run)")
         if min(self.chains, self.length, self.episodes) < 1 or self.steps < 0:
@@ -89,7 +95,7 @@ def _views(cfg: Evaluate) -> tuple[tuple[str, ...], tuple[int, int]]:
     """Rendered views and their size: what the policy needs, plus `front` for strips."""
     if cfg.policy == "bc":
         views, size = (cfg.bc.view,), cfg.bc.image_size
-    elif cfg.policy == "checkpoint":
+    elif cfg.policy in ("checkpoint", "world_model"):
         views, size = _checkpoint_views(cfg.checkpoint)
     else:
         views, size = (), cfg.image_size
@@ -115,6 +121,12 @@ def _policy(cfg: Evaluate, env: Any, params_out: dict) -> Any:
         print(f"bc: {metrics}")
         params_out["params"], params_out["bc"] = params, metrics
         return policy
+    if cfg.policy == "world_model":
+        from vla3d_jax.infer import WorldModel
+
+        wm = WorldModel.from_checkpoint(cfg.checkpoint, cfg.world_model)
+        params_out["params"] = wm.params
+        return wm.as_rollout_policy(cfg.imagine_goal)
     return load_checkpoint_policy(cfg, params_out)
 
 

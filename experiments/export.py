@@ -2,11 +2,12 @@
 
     python -m experiments.export --checkpoint runs/pretrain_small --out exported/
     python examples/run_exported_policy.py exported/ --instruction "open the drawer"
+    python -m experiments.export --checkpoint runs/align_small --out exported_wm/ --world-model
 
 The artifact holds the serialized function (symbolic batch size), the parameters as safetensors,
 the tokenizer and a manifest (input / output specs, vocabulary hash, action bounds, dataset
-statistics, JAX version, platforms). Goal generation is not exported yet: its functions arrive
-with the alignment stage.
+statistics, JAX version, platforms). With `--world-model` (an alignment run) the artifact holds
+the world-model loop's four steps instead (`vla3d_jax.export.world_model`).
 """
 
 import dataclasses
@@ -27,11 +28,25 @@ class ExportConfig:
     policy: PolicyConfig = PolicyConfig()
     platforms: tuple[str, ...] = PLATFORMS  # lowering targets in the one artifact
     step: int | None = None  # checkpoint step (default: the latest)
+    world_model: bool = False  # export an alignment run's world-model loop instead
 
 
 def main(argv: list[str] | None = None) -> dict:
     cfg = tyro.cli(ExportConfig, args=argv)
     enable_compilation_cache()
+    if cfg.world_model:
+        from vla3d_jax.export.world_model import export_world_model
+        from vla3d_jax.infer import WorldModel, WorldModelConfig
+
+        loop = WorldModelConfig(
+            action_units=cfg.policy.max_units, max_prompt_tokens=cfg.policy.max_prompt_tokens
+        )
+        manifest = export_world_model(
+            WorldModel.from_checkpoint(cfg.checkpoint, loop, cfg.step), cfg.out, cfg.platforms
+        )
+        print(f"{cfg.out}: world-model steps {sorted(manifest['steps'])} for "
+              f"{manifest['platforms']}, {manifest['num_params']:,} parameters")  # fmt: skip
+        return manifest
     policy = from_checkpoint(cfg.checkpoint, cfg.policy, cfg.step)
     manifest = export_policy(policy, cfg.out, cfg.platforms)
     print(

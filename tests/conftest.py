@@ -42,6 +42,28 @@ def tiny_dataset(tmp_path_factory):
     return out, generate_data.main([*TINY_DATA_ARGS, "--out", str(out)])
 
 
+@pytest.fixture(scope="session")
+def world_model_runs(tiny_dataset, tmp_path_factory):
+    """The whole debug pipeline on the tiny dataset, every stage trained 2 steps
+    (`experiments.world_model.debug_pipeline`): the root holding the runs llm/, vae/, rgbd/,
+    point/ and align/. Shared by the alignment and world-model tests, and built once per session
+    even under pytest-xdist (in the workers' common temporary directory, under a file lock)."""
+    import fcntl
+
+    from experiments.world_model import debug_pipeline
+
+    shared = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        shared = shared.parent
+    root = shared / "world_model_runs"
+    with open(shared / "world_model_runs.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not (root / "done").exists():
+            debug_pipeline(root, steps=2, data=tiny_dataset[0], progress=False)
+            (root / "done").touch()
+    return root
+
+
 @pytest.fixture(autouse=True, scope="module")
 def _release_compiled_programs():
     """Drop in-memory compiled programs after each test module: one process runs the whole suite,

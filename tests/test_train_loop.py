@@ -235,6 +235,17 @@ def test_loop_config_errors():
         loop.LoopConfig(max_nonfinite=0)
     with pytest.raises(ValueError, match="LoopConfig.eval_every must be >= 0"):
         loop.LoopConfig(eval_every=-1)
+    with pytest.raises(ValueError, match="LoopConfig.max_minutes must be >= 0"):
+        loop.LoopConfig(max_minutes=-1.0)
+
+
+def test_time_limit_stops_with_a_checkpoint_and_resume_continues(tmp_path, mesh):
+    """A run past max_minutes stops after the step in flight, saved as a last step; a resumed
+    run without the limit continues to num_steps."""
+    _train(tmp_path, mesh, 6, max_minutes=1e-9)
+    assert checkpoint.Checkpointer(tmp_path / loop.CHECKPOINT_DIR).latest_step() == 1
+    _train(tmp_path, mesh, 3, resume=True)
+    assert sorted(_train_records(tmp_path)) == [1, 2, 3]
 
 
 class _BytesStateIterator(ArrayIterator):

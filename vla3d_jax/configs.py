@@ -181,3 +181,117 @@ register(
         eval_batches=2,
     ),
 )
+
+
+# Diffusion training (`python -m experiments.train_diffusion`): the autoencoder first, then the
+# RGB-D goal model on it, and the point-cloud goal model. The small configs are sized for about
+# four minutes each on one H100 on data/calvin (128x128, 2 views); debug ones for CPU seconds.
+from vla3d_jax.train.diffusion import GOAL_FAMILIES, DiffusionConfig  # noqa: E402
+
+
+def _diffusion_debug(kind: str, **kw) -> DiffusionConfig:
+    return DiffusionConfig(
+        kind=kind,
+        data=("data/debug",),
+        workdir=f"runs/diffusion_{kind}_debug",
+        model="debug",
+        loader=LoaderConfig(
+            batch_size=8, max_prompt_tokens=64, max_scenes=1, families=GOAL_FAMILIES,
+            read_threads=1,
+        ),
+        optimizer=OptimizerConfig(peak_lr=2e-3, init_lr=1e-5, warmup_steps=5, total_steps=40,
+                                  end_lr=1e-4, weight_decay=0.01, grad_clip_norm=1.0),
+        loop=LoopConfig(num_steps=40, log_every=5, eval_every=20, checkpoint_every=20),
+        eval_batches=1,
+        eval_steps=8,
+        **kw,
+    )  # fmt: skip
+
+
+def _diffusion_small(kind: str, batch: int, lr: float, steps: int, **kw) -> DiffusionConfig:
+    return DiffusionConfig(
+        kind=kind,
+        data=("data/calvin",),
+        workdir=f"runs/diffusion_{kind}_small",
+        model="small",
+        loader=LoaderConfig(
+            batch_size=batch, max_prompt_tokens=64, max_scenes=1, families=GOAL_FAMILIES,
+            read_threads=16,
+        ),
+        optimizer=OptimizerConfig(peak_lr=lr, init_lr=1e-6, warmup_steps=250, total_steps=steps,
+                                  end_lr=lr / 20, weight_decay=0.01, grad_clip_norm=1.0),
+        loop=LoopConfig(num_steps=steps, log_every=50, eval_every=steps // 4,
+                        checkpoint_every=steps // 4),
+        eval_batches=4,
+        eval_steps=50,
+        **kw,
+    )  # fmt: skip
+
+
+register("diffusion_vae_debug", _diffusion_debug("vae"))
+register("diffusion_rgbd_debug", _diffusion_debug("rgbd", vae_workdir="runs/diffusion_vae_debug"))
+register("diffusion_point_debug", _diffusion_debug("point"))
+register("diffusion_vae_small", _diffusion_small("vae", batch=32, lr=4e-4, steps=2500))
+register(
+    "diffusion_rgbd_small",
+    _diffusion_small("rgbd", batch=64, lr=3e-4, steps=4000, vae_workdir="runs/diffusion_vae_small"),
+)
+register("diffusion_point_small", _diffusion_small("point", batch=64, lr=3e-4, steps=5000))
+
+
+# Alignment (`python -m experiments.align`): the pretrained LLM, the RGB-D and the point goal
+# model joined by the projector. Ablations are fields: `--condition text` (diffusion on its own
+# text conditioning), `--goal-boxes none` / `prompt` (boxes out of / also in the goal prompt).
+from vla3d_jax.models.projector import ProjectorConfig  # noqa: E402
+from vla3d_jax.train.align import AlignConfig  # noqa: E402
+
+ALIGN_FAMILIES = ("image_goal", "pcd_goal", "localization", "key_actions", "goal_key_actions")
+register(
+    "align_small",
+    AlignConfig(
+        llm_workdir="runs/pretrain_small",
+        rgbd_workdir="runs/diffusion_rgbd_small",
+        point_workdir="runs/diffusion_point_small",
+        workdir="runs/align_small",
+        projector=ProjectorConfig(num_queries=16, width=256, depth=2, num_heads=4),
+        lora_rank=8,
+        lora_alpha=8.0,
+        loader=LoaderConfig(
+            batch_size=32, max_prompt_tokens=64, families=ALIGN_FAMILIES, read_threads=16
+        ),
+        optimizer=OptimizerConfig(
+            peak_lr=2e-4,
+            init_lr=1e-6,
+            warmup_steps=100,
+            total_steps=1500,
+            end_lr=1e-5,
+            grad_clip_norm=1.0,
+        ),  # fmt: skip
+        loop=LoopConfig(num_steps=1500, log_every=25, eval_every=500, checkpoint_every=500),
+    ),
+)
+register(
+    "align_debug",
+    AlignConfig(
+        llm_workdir="runs/pretrain_debug",
+        rgbd_workdir="runs/diffusion_rgbd_debug",
+        point_workdir="runs/diffusion_point_debug",
+        workdir="runs/align_debug",
+        projector=ProjectorConfig(num_queries=4, width=32, depth=1, num_heads=2),
+        lora_rank=2,
+        lora_alpha=2.0,
+        loader=LoaderConfig(
+            batch_size=8, max_prompt_tokens=64, families=ALIGN_FAMILIES, read_threads=1
+        ),
+        optimizer=OptimizerConfig(
+            peak_lr=3e-3,
+            init_lr=1e-5,
+            warmup_steps=2,
+            total_steps=20,
+            end_lr=1e-4,
+            grad_clip_norm=1.0,
+        ),  # fmt: skip
+        loop=LoopConfig(num_steps=20, log_every=5, eval_every=10, checkpoint_every=10),
+        eval_batches=1,
+    ),
+)

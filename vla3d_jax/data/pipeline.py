@@ -20,12 +20,13 @@ from typing import Any
 
 import grain
 import jax
+import msgpack
 import numpy as np
 from jax.sharding import Mesh
 
 from vla3d_jax import sharding
 from vla3d_jax.data import shards
-from vla3d_jax.data.templates import FAMILIES
+from vla3d_jax.data.templates import FAMILIES, GOAL_BOXES, GOAL_FAMILIES, goal_box_variant
 from vla3d_jax.tokenizer import Tokenizer
 
 # Constrained-decoding modes per family (models/decoding.py: FREE 0, BOX 1, ACTIONS 2).
@@ -34,6 +35,7 @@ FAMILY_MODES = {
     "localization": MODE_BOX,
     "key_actions": MODE_ACTIONS,
     "dense_actions": MODE_ACTIONS,
+    "goal_key_actions": MODE_ACTIONS,
 }
 
 
@@ -51,6 +53,9 @@ class LoaderConfig:
     num_epochs: int | None = None  # None: repeat forever
     read_threads: int = 4  # Grain read threads (threads, not processes)
     goal_fields: bool = True  # decode goal images and clouds (off for LLM-only training)
+    # Object boxes of goal samples: "stored" (in the answer's goal span), "prompt" (also in the
+    # prompt) or "none" (removed); see `templates.goal_box_variant`.
+    goal_boxes: str = "stored"
 
     def __post_init__(self):
         if self.batch_size < 1:
@@ -58,6 +63,10 @@ class LoaderConfig:
         unknown = set(self.families) - set(FAMILIES)
         if unknown:
             raise ValueError(f"LoaderConfig.families: unknown {sorted(unknown)}")
+        if self.goal_boxes not in GOAL_BOXES:
+            raise ValueError(
+                f"LoaderConfig.goal_boxes must be one of {GOAL_BOXES}, got {self.goal_boxes!r}"
+            )
 
 
 def dataset_info(directory: str | Path) -> dict[str, Any]:
@@ -99,9 +108,14 @@ class _Decode(grain.transforms.Map):
             for k in ("rgb", "depth", "K", "cam2world"):
                 out[k][i] = frame[k]
             out["scene_valid"][i] = True
+        prompt, answer = meta["prompt"], meta["answer"]
         try:
-            p_ids, p_mask = self.tok.encode_batch([meta["prompt"]], cfg.max_prompt_tokens)
-            a_ids, a_mask = self.tok.encode_batch([meta["answer"]], cfg.max_answer_tokens)
+            if meta["family"] in GOAL_FAMILIES:
+                prompt, answer = goal_box_variant(
+                    prompt, answer, meta["instruction"], cfg.goal_boxes
+                )
+            p_ids, p_mask = self.tok.encode_batch([prompt], cfg.max_prompt_tokens)
+            a_ids, a_mask = self.tok.encode_batch([answer], cfg.max_answer_tokens)
         except ValueError as err:
             raise ValueError(f"{where}: {err}") from None
         out |= {
@@ -144,7 +158,13 @@ class _FamilyFilter(grain.transforms.Filter):
         self.families = families
 
     def filter(self, record: bytes) -> bool:
-        return shards.decode_sample(record)["meta"]["family"] in self.families
+        # Only the meta is read (plain msgpack, images left encoded): decoding every record
+        # a filter drops would cost more than decoding the ones it keeps.
+        try:
+            family = json.loads(msgpack.unpackb(record, raw=False)["meta"])["family"]
+        except Exception:  # noqa: BLE001 - decode_sample raises the error naming the record
+            family = shards.decode_sample(record)["meta"]["family"]
+        return family in self.families
 
 
 def make_dataset(

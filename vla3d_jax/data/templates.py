@@ -2,7 +2,9 @@
 interaction tokens, from an episode and its 3D annotation.
 
 Families (paper Table 7 plus embodied and what-if QA): verification, task_caption, localization,
-dense_caption, image_goal, pcd_goal, key_actions, dense_actions, embodied_qa, what_if_qa. Every
+dense_caption, image_goal, pcd_goal, key_actions, dense_actions, embodied_qa, what_if_qa, and
+goal_key_actions (key actions given the current and the goal scene, which the world-model loop
+feeds with its imagined goal). Every
 template has at least five phrasings in a seeded paraphrase bank (standing in for the paper's
 LLM rewriting); the phrasing used is recorded in `Sample.paraphrase`. A user-supplied rewriter
 (`rewriter(text, context) -> text`) may rewrite prompts further; it must keep the interaction
@@ -35,7 +37,9 @@ FAMILIES = (
     "dense_actions",
     "embodied_qa",
     "what_if_qa",
+    "goal_key_actions",
 )
+GOAL_FAMILIES = ("image_goal", "pcd_goal")
 
 # {i}: instruction, {o}: object span, {l}: location tokens, {a}: action tokens. Index 0 is the
 # paper's own template where it has one.
@@ -109,6 +113,15 @@ BANK: dict[str, tuple[str, ...]] = {
         "{s0} The robot runs the actions {a}. What is the result?",
         "Given {s0}, what task do the actions {a} accomplish?",
         "In the scene {s0}, what would executing {a} do?",
+    ),
+    # Key actions towards a goal scene (the final frame in the data; the imagined goal of the
+    # world-model loop at inference).
+    "goal_key_actions": (
+        "The current scene is {s0} and the goal scene is {s1}. {i}. Predict key actions.",
+        "Scene now: {s0}. Goal: {s1}. Instruction: {i}. Predict key actions.",
+        "{s0} The robot must {i} and reach {s1}. Predict key actions.",
+        "Given the scene {s0} and the goal {s1}, {i}. Predict key actions.",
+        "Current scene: {s0}. Goal scene: {s1}. Task: {i}. Predict key actions.",
     ),
 }
 
@@ -278,6 +291,20 @@ class Annotator:
             out.append(Sample("key_actions", prompt, answer, (frame,), k, target_actions=ahead))
         return out
 
+    def _goal_key_actions(self, ep, ann, rng):
+        out = []
+        goal = ann.goal_frame
+        for frame in self._action_starts(ep, rng):
+            step = int(ep.frame_steps[frame])
+            ahead = ann.key_actions[ann.keyframes > step]
+            if len(ahead) == 0 or frame == goal:
+                continue
+            prompt, k = self._phrase(rng, "goal_key_actions", s0=SCENE, s1=SCENE, i=ep.instruction)
+            answer = tk.encode_actions(ahead, self.cfg.action_bounds).text
+            scenes = (frame, goal)
+            out.append(Sample("goal_key_actions", prompt, answer, scenes, k, target_actions=ahead))
+        return out
+
     def _dense_actions(self, ep, ann, rng):
         out = []
         for frame in self._action_starts(ep, rng):
@@ -320,3 +347,46 @@ class Annotator:
         return [
             Sample("what_if_qa", prompt, answer, (0,), k, target_actions=ann.key_actions.copy())
         ]
+
+
+# ------------------------------------------------------------------ goal boxes (alignment)
+
+GOAL_BOXES = ("stored", "prompt", "none")
+_LOC_RUN = re.compile(r"(?:<loc\d+>)+")
+
+
+def strip_boxes(text: str) -> str:
+    """`text` without its `<loc>` tokens (the `<obj> ... </obj>` markers stay)."""
+    return re.sub(r" {2,}", " ", _LOC_RUN.sub("", text)).strip()
+
+
+def goal_instruction(answer: str) -> str:
+    """The grounded instruction between a goal answer's enclosing tokens."""
+    for start, end in ((tk.IMAGE_START, tk.IMAGE_END), (tk.PCD_START, tk.PCD_END)):
+        if answer.startswith(start):
+            if end not in answer:
+                raise ValueError(f"goal answer {answer!r} opens {start} but has no {end}")
+            return answer[len(start) : answer.index(end)].strip()
+    raise ValueError(f"not a goal answer (no {tk.IMAGE_START} / {tk.PCD_START}): {answer!r}")
+
+
+def goal_box_variant(prompt: str, answer: str, instruction: str, mode: str) -> tuple[str, str]:
+    """A goal sample's (prompt, answer) with its object boxes placed as `mode` says.
+
+    "stored": as generated (the boxes appear in the answer's goal span only); "prompt": also in
+    the prompt, whose plain instruction is replaced by the grounded one from the answer (so a
+    predicted box can be handed to the goal prompt at inference); "none": no boxes anywhere (the
+    paper's "w/o Pred BBox" ablation). Raises if the prompt does not hold the instruction once.
+    """
+    if mode not in GOAL_BOXES:
+        raise ValueError(f"goal boxes mode must be one of {GOAL_BOXES}, got {mode!r}")
+    if mode == "stored":
+        return prompt, answer
+    if mode == "none":
+        return prompt, strip_boxes(answer)
+    if prompt.count(instruction) != 1:
+        raise ValueError(
+            f"goal prompt {prompt!r} holds the instruction {instruction!r} "
+            f"{prompt.count(instruction)} times; 'prompt' boxes need it exactly once"
+        )
+    return prompt.replace(instruction, goal_instruction(answer)), answer

@@ -33,7 +33,7 @@ TEXT_FAMILIES = (
     "task_caption", "dense_caption", "embodied_qa", "what_if_qa", "verification",
     "image_goal", "pcd_goal",
 )  # fmt: skip
-ACTION_FAMILIES = ("key_actions", "dense_actions")
+ACTION_FAMILIES = ("key_actions", "dense_actions", "goal_key_actions")
 _TEXT_METRICS = ("BLEU-1", "BLEU-2", "BLEU-3", "BLEU-4", "METEOR", "ROUGE-L", "EM@1")
 
 

@@ -51,6 +51,7 @@ class LoopConfig:
     checkpoint_every: int = 1000  # save every this many steps (and at the last step)
     keep: int = 3  # checkpoints kept on disk (the most recent ones)
     max_nonfinite: int = 10  # stop with NonFiniteError after this many non-finite steps in a row
+    max_minutes: float = 0.0  # also stop (evaluate, checkpoint) after this much training; 0: none
     seed: int = 0  # base key of the run: model init and every step's rng derive from it
     progress: bool = True  # show a tqdm progress bar (process 0)
     tensorboard: bool = True  # write TensorBoard event files beside metrics.jsonl
@@ -61,6 +62,8 @@ class LoopConfig:
                 raise ValueError(f"LoopConfig.{field} must be >= 1, got {getattr(self, field)}")
         if self.eval_every < 0:
             raise ValueError(f"LoopConfig.eval_every must be >= 0, got {self.eval_every}")
+        if self.max_minutes < 0:
+            raise ValueError(f"LoopConfig.max_minutes must be >= 0, got {self.max_minutes}")
 
 
 def _check_iterator(it: Any) -> None:
@@ -74,6 +77,13 @@ def _check_iterator(it: Any) -> None:
 
 def _host_int(x: jax.Array) -> int:
     return int(np.asarray(x.addressable_data(0)))
+
+
+def _all_agree(flag: bool) -> bool:
+    """Process 0's `flag` on every process (clocks differ; the processes must stop together)."""
+    if jax.process_count() == 1:
+        return flag
+    return bool(multihost_utils.broadcast_one_to_all(np.bool_(flag)))
 
 
 def _prepare(workdir: Path, resume: bool, overwrite: bool) -> None:
@@ -141,13 +151,16 @@ def train(
     mesh_cfg: MeshConfig | None = None,
     resume: bool = False,
     overwrite: bool = False,
+    init_params: Callable[[nnx.State], nnx.State] | None = None,
 ) -> dict[str, float]:
     """Train to `loop_cfg.num_steps`; return the last step's metrics (and the last eval's).
 
     `resume` continues from the latest checkpoint in `workdir` if there is one (step,
     parameters, optimiser state, rng and data iterator state all restored) and else starts
     fresh; `overwrite` starts fresh in an existing directory, deleting its checkpoints and
-    logs. A directory holding files needs one or the other. On KeyboardInterrupt the current
+    logs. A directory holding files needs one or the other. `init_params` maps a fresh state's
+    parameters to the ones to start from (e.g. pretrained weights, placed on the given leaves'
+    shardings); it is not applied on resume. On KeyboardInterrupt the current
     state is checkpointed before the interrupt propagates. If `train_iter` runs out early the
     run ends there (with a warning), checkpointed as if it were the last step.
     """
@@ -187,6 +200,8 @@ def train(
                 train_iter.set_state(restored.data_state)
         else:
             state = init()
+            if init_params is not None:
+                state = state.replace(params=init_params(state.params))
         step = _host_int(state.step)
         writer = cleanup.enter_context(
             metrics_log.MetricsWriter(workdir, start_step=step, tensorboard=loop_cfg.tensorboard)
@@ -202,6 +217,7 @@ def train(
         final: dict[str, float] = {}
         data_state = train_iter.get_state()
         last_log = (step, time.perf_counter())
+        deadline = last_log[1] + 60.0 * loop_cfg.max_minutes if loop_cfg.max_minutes else None
         try:
             batch = None
             if step < loop_cfg.num_steps:
@@ -214,7 +230,9 @@ def train(
                 step += 1
                 data_state = train_iter.get_state()  # matches `state`: the next batch is unread
                 batch = None
-                if step < loop_cfg.num_steps:
+                if deadline is not None and _all_agree(time.perf_counter() >= deadline):
+                    print(f"stopping at step {step}: LoopConfig.max_minutes reached")
+                elif step < loop_cfg.num_steps:
                     try:  # fetch the next batch while the device runs this step
                         batch = sharding.shard_batch(next(train_iter), mesh)
                     except StopIteration:

@@ -1,1 +1,2 @@
-"""Goal-generation diffusion: schedules, losses, samplers, RGB-D autoencoder, latent UNet, point transformer."""
+"""Goal-generation diffusion: schedules, losses, samplers, RGB-D autoencoder, latent UNet,
+point transformer."""
