@@ -274,7 +274,10 @@ def _run_assets(workdir: str | Path, field: str, step: int | None = None) -> dic
         raise FileNotFoundError(
             f"DiffusionConfig.{field}={str(workdir)!r}: no checkpoints/ there; train that run first"
         )
-    assets = ckpt_lib.restore_assets(directory, step)
+    try:
+        assets = ckpt_lib.restore_assets(directory, step)
+    except FileNotFoundError as err:
+        raise FileNotFoundError(f"DiffusionConfig.{field}={str(workdir)!r}: {err}") from None
     if "kind" not in assets or "model_config" not in assets:
         raise ValueError(f"DiffusionConfig.{field}={str(workdir)!r} is not a diffusion-stage run")
     return assets

@@ -17,9 +17,12 @@ without cameras, so the start frame's camera is used for both), so a pixel is a 
   the paper's per-sample normalisation, see `train/diffusion_eval.py`). Colours go to [-1, 1].
 
 The training target of start point i (`training_pair`): the goal point at the same pixel when
-the goal keeps that pixel; otherwise (the point's object moved away) an entropic optimal-
-transport match into the goal points that appear where the start had nothing (or into all goal
-points if none appears), so a moved object's start points learn to travel to where it went.
+the goal keeps that pixel; otherwise (the point's object moved away) its image under a semi-
+relaxed entropic optimal transport (colour-aware cost) into the goal points that appear where the
+start had nothing (or into all goal points if none appears), so a moved object's start points
+learn to travel to where it went. What appears with no start point to move there (e.g. the arm
+entering the workspace) cannot be generated from this view's initial points; it counts against
+the model and the copy baseline alike.
 """
 
 import dataclasses
