@@ -53,6 +53,21 @@ def _assert_tree_equal(a, b, what: str = "") -> None:
         np.testing.assert_array_equal(x, y, err_msg=f"{what} {jax.tree_util.keystr(path)}")
 
 
+def _assert_tree_close(a, b, what: str = "") -> None:
+    """Equal pytrees up to float rounding: two separately compiled programs (a reset fused into a
+    step, and a reset alone) may round differently in the last bit. Integers must match exactly."""
+    a, b = _host(a), _host(b)
+    assert jax.tree.structure(a) == jax.tree.structure(b), what
+    for (path, x), y in zip(
+        jax.tree_util.tree_leaves_with_path(a), jax.tree.leaves(b), strict=True
+    ):
+        msg = f"{what} {jax.tree_util.keystr(path)}"
+        if np.issubdtype(x.dtype, np.floating):
+            np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7, err_msg=msg)
+        else:
+            np.testing.assert_array_equal(x, y, err_msg=msg)
+
+
 def _world(tree, i: int):
     return jax.tree.map(lambda x: x[i], tree)
 
@@ -254,19 +269,19 @@ def test_auto_reset_resets_only_done_worlds():
     own = (wrappers.RESET_RNG, wrappers.FINAL_OBS, wrappers.FINAL_METRICS)
     inner_info = {k: v for k, v in state.info.items() if k not in own}
     plain = jax.jit(inner.step)(state.replace(info=inner_info), action)
-    for i in np.flatnonzero(~finishing):  # untouched worlds: bit-identical to a plain step
-        _assert_tree_equal(_world(out.replace(info={}), i), _world(plain.replace(info={}), i))
-        _assert_tree_equal(_world({k: out.info[k] for k in plain.info}, i), _world(plain.info, i))
+    for i in np.flatnonzero(~finishing):  # untouched worlds: what a plain step gives
+        _assert_tree_close(_world(out.replace(info={}), i), _world(plain.replace(info={}), i))
+        _assert_tree_close(_world({k: out.info[k] for k in plain.info}, i), _world(plain.info, i))
         _assert_tree_equal(out.info[wrappers.RESET_RNG][i], state.info[wrappers.RESET_RNG][i])
     episode_rng, next_rng = split_keys(state.info[wrappers.RESET_RNG], 1)
     fresh = jax.jit(inner.reset)(episode_rng)
     for i in np.flatnonzero(finishing):  # finished worlds: the new episode's first state
-        _assert_tree_equal(_world(out.data, i), _world(fresh.data, i))
-        _assert_tree_equal(_world(out.obs, i), _world(fresh.obs, i))
+        _assert_tree_close(_world(out.data, i), _world(fresh.data, i))
+        _assert_tree_close(_world(out.obs, i), _world(fresh.obs, i))
         _assert_tree_equal(out.info[wrappers.RESET_RNG][i], next_rng[i])
         assert out.info["steps"][i] == 0 and out.reward[i] == plain.reward[i]
         assert out.info[wrappers.FINAL_METRICS]["success"][i] == 1
-        _assert_tree_equal(_world(out.info[wrappers.FINAL_OBS], i), _world(plain.obs, i))
+        _assert_tree_close(_world(out.info[wrappers.FINAL_OBS], i), _world(plain.obs, i))
     _assert_tree_equal(step(state, action), out, "auto-reset is deterministic")
 
 
