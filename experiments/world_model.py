@@ -163,22 +163,6 @@ def _true_goal_cloud(wm: WorldModel, scene: dict, goal: dict, seed: int) -> dict
     return {"goal_cloud": goal_clouds.to_world(cfg, g["goal"]), "goal_mask": g["goal_mask"]}
 
 
-def _reference_ids(tokenizer, texts: list[str]) -> np.ndarray:
-    """Token ids [B, L] of reference action texts as constrained decoding writes them: without
-    the SentencePiece dummy-prefix piece that encoding puts before a leading special token
-    (constrained decoding cannot emit it, so it would shift every position by one)."""
-    rows = [tokenizer.encode(t) for t in texts]
-    try:
-        prefix = tokenizer.piece_to_id("\u2581")
-    except KeyError:  # a vocabulary without the bare prefix piece never emits it
-        prefix = -1
-    rows = [r[1:] if r and r[0] == prefix else r for r in rows]
-    out = np.full((len(rows), max(map(len, rows))), tokenizer.pad_id, np.int32)
-    for k, r in enumerate(rows):
-        out[k, : len(r)] = r
-    return out
-
-
 def _iou_rows(pred: list[np.ndarray], true: list[np.ndarray]) -> list[float]:
     if not pred:
         return []
@@ -239,7 +223,7 @@ def evaluate(wm: WorldModel, cfg: WorldModelRun, episodes: list[dict]) -> dict[s
             if np.isfinite(float(v)):
                 sums[k] += float(v) * n
                 counts[k] += n
-        refs = _reference_ids(wm.tokenizer, [ep["actions"] for ep in rows])
+        refs, _ = wm.tokenizer.encode_batch([ep["actions"] for ep in rows], 96)
         for name, ids in (("imagined_goal", out["ids"]), ("no_goal", out["ids_no_goal"]),
                           ("true_goal", oracle["ids"])):  # fmt: skip
             length = max(ids.shape[1], refs.shape[1])

@@ -88,6 +88,17 @@ def test_every_special_token_is_one_id_anywhere(tok):
             assert token not in "".join(tok.id_to_piece(j) for j in others)
 
 
+def test_a_leading_special_token_is_the_first_id(tok):
+    """No dummy-prefix piece before a leading special token (as HF's T5 tokenizer): a model that
+    must write a box or actions from its first decoding position can reproduce the reference."""
+    ids = tok.encode("<aloc3><arot1> cup", add_eos=False)
+    assert ids[:2] == [tok.piece_to_id("<aloc3>"), tok.piece_to_id("<arot1>")]
+    batch, _ = tok.encode_batch(["<loc1> cup", "cup <loc1>"], max_len=8)
+    assert batch[0, 0] == tok.piece_to_id("<loc1>")
+    assert tok.decode(batch[0]) == "<loc1> cup" and tok.decode(batch[1]) == "cup <loc1>"
+    assert not tok.is_special(batch[1, 0]) and tok.is_special(batch[0, 0])
+
+
 def test_round_trip_keeps_special_tokens(tok):
     texts = [
         "pick up <obj> the red cup </obj><loc1><loc2><loc3><loc4><loc5><loc255>",

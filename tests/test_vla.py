@@ -268,7 +268,7 @@ def test_decode_answers_stops_at_eos():
 
 def _paths(tree, mask=None):
     flat = jax.tree_util.tree_leaves_with_path(tree if mask is None else mask)
-    return {"/".join(map(str, freeze._names(p))): m for p, m in flat}
+    return {"/".join(map(str, freeze.path_names(p))): m for p, m in flat}
 
 
 def test_freeze_policies_mark_the_expected_leaves():

@@ -217,14 +217,8 @@ def make_steps(model: align_model.AlignedVLA, cfg: WorldModelConfig, bounds: dic
         k_rgbd, k_point = jax.random.split(key)
         half = lambda x, i: x[i * b : (i + 1) * b]  # noqa: E731
         image_batch = jax.tree.map(lambda x: half(x, 0), batch)
-        # `RGBDGoalModel.sample` reads the goal frame's fields through `goal_images` although
-        # it only uses the initial ones: placeholders (never read into the result) stand in.
-        placeholders = {
-            "goal_rgb": jnp.zeros_like(scene["rgb"]),
-            "goal_depth": jnp.full(jnp.shape(scene["depth"]), jnp.inf, jnp.float32),
-        }
         rgbd = m.rgbd.sample(
-            image_batch | placeholders, k_rgbd, *(half(c, 0) for c in conds["image"]),
+            image_batch, k_rgbd, *(half(c, 0) for c in conds["image"]),
             steps=cfg.rgbd_steps, guidance=cfg.rgbd_guidance,
         )  # fmt: skip
         point = m.point.sample(

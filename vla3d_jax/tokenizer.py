@@ -14,7 +14,8 @@ around it ("cup<loc3>" -> the pieces of "cup", then `<loc3>`). Text round-trips 
 `encode`/`decode` up to SentencePiece's normalisation (NFKC; tabs and newlines become spaces, runs
 of whitespace collapse to one space, leading/trailing whitespace is dropped) and characters missing
 from the vocabulary (decoded as " ⁇ "). A space before a special token costs one extra "▁" id;
-glue specials to the preceding word where that matters.
+glue specials to the preceding word where that matters. A text that starts with a special token
+gets no dummy-prefix "▁" (as in Hugging Face's T5 tokenizer).
 """
 
 import dataclasses
@@ -227,6 +228,18 @@ class Tokenizer:
         if glued[-len(ids) :] != ids or len(glued) > len(ids) + 1:
             raise ValueError("special tokens do not encode to single ids inside text")
         self.first_special_id, self.num_special_tokens = first, len(specials)
+        self._prefix_id = glued[0] if len(glued) == len(ids) + 1 else None
+
+    def _strip_prefix(self, row: list[int]) -> list[int]:
+        """Drop the dummy-prefix "▁" SentencePiece puts before a text that starts with a special
+        token, as Hugging Face's T5 tokenizer does (added tokens are split off before
+        SentencePiece runs). A model then writes a box or actions from its first position."""
+        if len(row) > 1 and row[0] == self._prefix_id and self.is_special(row[1]):
+            return row[1:]
+        return row
+
+    def is_special(self, i: int) -> bool:
+        return self.first_special_id <= int(i) < self.first_special_id + self.num_special_tokens
 
     @classmethod
     def from_bytes(cls, model_bytes: bytes) -> "Tokenizer":
@@ -267,7 +280,7 @@ class Tokenizer:
         return self._sp.id_to_piece(int(i))
 
     def encode(self, text: str, add_eos: bool = True) -> list[int]:
-        return self._sp.encode(text, add_eos=add_eos)
+        return self._strip_prefix(self._sp.encode(text, add_eos=add_eos))
 
     def encode_batch(
         self,
@@ -283,7 +296,7 @@ class Tokenizer:
             raise ValueError(f"truncation must be 'error' or 'truncate', got {truncation!r}")
         if max_len < 1:
             raise ValueError(f"max_len must be >= 1, got {max_len}")
-        rows = self._sp.encode(list(texts), add_eos=add_eos)
+        rows = [self._strip_prefix(r) for r in self._sp.encode(list(texts), add_eos=add_eos)]
         long = [(k, len(r)) for k, r in enumerate(rows) if len(r) > max_len]
         if long and truncation == "error":
             k, n = long[0]

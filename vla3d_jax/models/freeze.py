@@ -64,8 +64,9 @@ def trainable_filter(policy: str, train_backbone: bool = True) -> Callable[[tupl
     return selects
 
 
-def _names(path: tuple) -> tuple[Any, ...]:
-    """A pytree key path as plain names, without the `.value` an nnx.Variable adds."""
+def path_names(path: tuple) -> tuple[Any, ...]:
+    """A pytree key path as plain names (list indices stay ints), without the trailing `.value`
+    an nnx.Variable adds (a layer may itself be called "value")."""
     if path and isinstance(path[-1], jax.tree_util.GetAttrKey) and path[-1].name == "value":
         path = path[:-1]
     out = []
@@ -80,7 +81,7 @@ def _names(path: tuple) -> tuple[Any, ...]:
 
 
 def _paths(tree: Any) -> list[tuple[Any, ...]]:
-    return [_names(p) for p, _ in jax.tree_util.tree_leaves_with_path(tree)]
+    return [path_names(p) for p, _ in jax.tree_util.tree_leaves_with_path(tree)]
 
 
 def trainable_mask(model_state: Any, policy: str = "paper", train_backbone: bool = True) -> Any:
@@ -103,7 +104,7 @@ def trainable_mask(model_state: Any, policy: str = "paper", train_backbone: bool
                 f"{names}: pass the parameters of a `VLA` (paths from the model root)"
             )
     return jax.tree_util.tree_map_with_path(
-        lambda path, _: trains(_names(path), policy, train_backbone), model_state
+        lambda path, _: trains(path_names(path), policy, train_backbone), model_state
     )
 
 
@@ -125,12 +126,12 @@ def mask_token_rows(tree: Any, token_ids: Sequence[int] | np.ndarray) -> Any:
     found = []
 
     def leaf(path, x):
-        axis = EMBEDDING_TABLES.get(_names(path))
+        axis = EMBEDDING_TABLES.get(path_names(path))
         if axis is None:
             return x
         vocab = x.shape[axis]
         if token_ids.size and (token_ids.min() < 0 or token_ids.max() >= vocab):
-            raise ValueError(f"token_ids must lie in [0, {vocab}), the rows of {_names(path)}")
+            raise ValueError(f"token_ids must lie in [0, {vocab}), the rows of {path_names(path)}")
         found.append(path)
         keep = np.zeros(vocab, bool)
         keep[token_ids] = True

@@ -240,19 +240,8 @@ def load_pretrained(
 
 
 def param_names(path: tuple) -> tuple[str, ...]:
-    """A parameter's key path as names from the model root (list indices as strings), without
-    the trailing `.value` of its nnx.Variable (a layer may itself be called "value")."""
-    if path and isinstance(path[-1], jax.tree_util.GetAttrKey) and path[-1].name == "value":
-        path = path[:-1]
-    out = []
-    for key in path:
-        for attr in ("key", "name", "idx"):
-            if hasattr(key, attr):
-                out.append(str(getattr(key, attr)))
-                break
-        else:
-            out.append(str(key))
-    return tuple(out)
+    """A parameter's key path as names from the model root (list indices as strings)."""
+    return tuple(map(str, freeze.path_names(path)))
 
 
 def flatten_pure(tree: Any, prefix: tuple = ()) -> dict[tuple[str, ...], Any]:

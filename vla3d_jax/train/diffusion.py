@@ -27,7 +27,7 @@ from flax import nnx
 
 from vla3d_jax import sharding
 from vla3d_jax.data.pipeline import Loader, LoaderConfig, dataset_info
-from vla3d_jax.models import lora
+from vla3d_jax.models import freeze, lora
 from vla3d_jax.models.diffusion.goal import (
     GoalDiffusion,
     PointGoalConfig,
@@ -204,15 +204,7 @@ class HeldOut:
 
 
 def _names(path: tuple) -> tuple[str, ...]:
-    out = []
-    for key in path:
-        for attr in ("key", "name", "idx"):
-            if hasattr(key, attr):
-                out.append(str(getattr(key, attr)))
-                break
-        else:
-            out.append(str(key))
-    return tuple(n for n in out if n != "value")
+    return tuple(map(str, freeze.path_names(path)))
 
 
 def _flatten(tree: Any, prefix: tuple = ()) -> dict[tuple[str, ...], np.ndarray]:

@@ -175,12 +175,15 @@ class RGBDGoalConfig:
         return frames | fake_prompts(k_text, self.text, batch_size)
 
 
+def start_images(batch: Batch) -> dict[str, jax.Array]:
+    """View 0 of the first scene (the initial state): rgb uint8 [B, H, W, 3], depth [B, H, W]
+    metres. All that sampling reads."""
+    return {"start_rgb": batch["rgb"][:, 0, 0], "start_depth": batch["depth"][:, 0, 0]}
+
+
 def goal_images(batch: Batch) -> dict[str, jax.Array]:
-    """View 0 of the first scene (initial) and of the goal frame: rgb uint8 [B, H, W, 3] and
-    depth [B, H, W] metres."""
-    return {
-        "start_rgb": batch["rgb"][:, 0, 0],
-        "start_depth": batch["depth"][:, 0, 0],
+    """`start_images` and view 0 of the goal frame, as "goal_rgb" / "goal_depth"."""
+    return start_images(batch) | {
         "goal_rgb": batch["goal_rgb"][:, 0],
         "goal_depth": batch["goal_depth"][:, 0],
     }
@@ -248,7 +251,7 @@ class RGBDGoalModel(nnx.Module):
         image_scale, text_scale = (
             (1.0, guidance) if not isinstance(guidance, tuple | list) else tuple(guidance)
         )
-        im = goal_images(batch)
+        im = start_images(batch)
         z_start = self.encode(im["start_rgb"], im["start_depth"])
         b = z_start.shape[0]
         schedule = spec.make_schedule()
