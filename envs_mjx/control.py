@@ -30,7 +30,8 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from envs_mjx.scene import FINGER_TRAVEL, Scene
+from envs_mjx.mjcf import FINGER_TRAVEL
+from envs_mjx.scene import Scene
 
 MODES = ("absolute", "delta")
 

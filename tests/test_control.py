@@ -13,7 +13,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from envs_mjx import control, scene
+from envs_mjx import control, mjcf, scene
 from vla3d_jax.testing import assert_lowers
 
 CFG = control.ControlConfig()
@@ -181,7 +181,7 @@ def test_delta_mode_targets(sc):
         control.euler_to_mat(jnp.asarray(home[3:6]))
     )
     np.testing.assert_allclose(rot, expected, atol=1e-5)
-    np.testing.assert_allclose(grip, 0.3 * scene.FINGER_TRAVEL, atol=1e-7)
+    np.testing.assert_allclose(grip, 0.3 * mjcf.FINGER_TRAVEL, atol=1e-7)
     # The absolute mode clips targets to the workspace box.
     pos, _, _ = control.action_to_target(
         sc, data, jnp.array([2.0, 0.0, -1.0, math.pi, 0, 0, 1]), CFG, sc.mjx_model
@@ -222,7 +222,7 @@ def test_control_step_reaches_targets_with_physics(sc, closed_loop):
         f" {np.degrees(rot_err)} deg"
     )
     assert pos_err.max() < POS_TOL and rot_err.max() < ROT_TOL
-    opening = np.asarray(data.qpos[:, sc.finger_qpos_adr]).mean(1) / scene.FINGER_TRAVEL
+    opening = np.asarray(data.qpos[:, sc.finger_qpos_adr]).mean(1) / mjcf.FINGER_TRAVEL
     np.testing.assert_allclose(opening, targets[:, 6], atol=0.03)
 
 

@@ -12,7 +12,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from envs_mjx import control, scene
+from envs_mjx import control, mjcf, scene
 
 # Budgets the contact candidates must stay within (the counts are printed by the test).
 MAX_PAIRS = {"playtable": 25, "rlbench": 33}
@@ -37,7 +37,7 @@ CFG = control.ControlConfig()
 STEPS_1S = 30  # control steps in one second at 30 Hz
 
 
-@pytest.fixture(scope="module", params=scene.SCENE_NAMES)
+@pytest.fixture(scope="module", params=mjcf.SCENE_NAMES)
 def sc(request):
     return scene.load_scene(request.param)
 
@@ -74,9 +74,9 @@ def _dh_flange(q):
         return t
 
     pose = np.eye(4)
-    for (a, d, alpha), theta in zip(scene.PANDA_DH, q, strict=True):
+    for (a, d, alpha), theta in zip(mjcf.PANDA_DH, q, strict=True):
         pose = pose @ rot_x(alpha) @ trans(a, 0, 0) @ rot_z(theta) @ trans(0, 0, d)
-    return pose @ trans(0, 0, scene.PANDA_FLANGE)
+    return pose @ trans(0, 0, mjcf.PANDA_FLANGE)
 
 
 def test_arm_matches_panda_dh_kinematics(sc):
@@ -95,7 +95,7 @@ def test_arm_matches_panda_dh_kinematics(sc):
         np.testing.assert_allclose(rot, flange[:3, :3] @ hand_yaw, atol=1e-6)
     np.testing.assert_allclose(
         m.jnt_range[m.jnt_qposadr.searchsorted(sc.arm_qpos_adr)],
-        scene.PANDA_JOINT_LIMITS,
+        mjcf.PANDA_JOINT_LIMITS,
         atol=1e-6,
     )
 
@@ -109,7 +109,7 @@ def test_home_pose_points_down_above_table(sc):
     assert 0.3 < pos[0] < 0.6 and abs(pos[1]) < 1e-6 and 0.3 < pos[2] < 0.5, pos
     np.testing.assert_allclose(rot[:, 2], [0, 0, -1], atol=1e-6)  # fingers point down
     np.testing.assert_allclose(np.abs(rot[:, 1]), [0, 1, 0], atol=1e-5)  # close along world y
-    np.testing.assert_allclose(d.qpos[sc.finger_qpos_adr], [scene.FINGER_TRAVEL] * 2)
+    np.testing.assert_allclose(d.qpos[sc.finger_qpos_adr], [mjcf.FINGER_TRAVEL] * 2)
 
 
 def test_contact_pairs_are_few_and_supported(sc):
@@ -172,7 +172,7 @@ def test_unknown_scene_and_bad_options_raise():
     with pytest.raises(ValueError, match="unknown scene"):
         scene.load_scene("kitchen")
     with pytest.raises(ValueError, match="solver"):
-        scene.PhysicsOptions(solver="PGS")
+        mjcf.PhysicsOptions(solver="PGS")
 
 
 def test_load_scene_is_cached():
@@ -311,7 +311,7 @@ def rlbench_run():
     settled = jax.device_get(data)
     q = np.asarray(settled.qpos[2])
     cup = q[sc.object_qpos_adr["target_cup"] :][:3]
-    wall = [cup[0], cup[1] + scene.CUP_HALF - scene.CUP_WALL, 0.06]  # the +y wall's top band
+    wall = [cup[0], cup[1] + mjcf.CUP_HALF - mjcf.CUP_WALL, 0.06]  # the +y wall's top band
     a = sc.object_qpos_adr["umbrella"]
     rot = np.zeros(9)
     mujoco.mju_quat2Mat(rot, q[a + 3 : a + 7].astype(np.float64))
@@ -349,6 +349,6 @@ def test_rlbench_objects_can_be_grasped(rlbench_run):
     walls = [sc.geom_id(f"target_cup_wall{k}") for k in range(4)]
     assert q[1, cup + 2] - q0[1, cup + 2] > 0.08, "cup not lifted"
     assert all(_touching(d, 1, pad, walls) for pad in sc.finger_pad_geoms)
-    assert q[2, umbrella + 2] > scene.UMBRELLA_STAND_HEIGHT, "umbrella still in its stand"
+    assert q[2, umbrella + 2] > mjcf.UMBRELLA_STAND_HEIGHT, "umbrella still in its stand"
     assert q[3, knife + 2] - q0[3, knife + 2] > 0.06, "knife not lifted"
     assert _touching(d, 3, sc.finger_pad_geoms[0], [sc.geom_id("knife_handle")])

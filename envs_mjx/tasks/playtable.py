@@ -46,7 +46,8 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from envs_mjx.scene import BUTTON_TRAVEL, DRAWER_TRAVEL, SLIDER_TRAVEL, load_scene
+from envs_mjx.mjcf import BUTTON_TRAVEL, DRAWER_TRAVEL, SLIDER_TRAVEL
+from envs_mjx.scene import load_scene
 from envs_mjx.tasks.base import (
     SceneTaskConfig,
     SceneTaskEnv,
@@ -73,7 +74,7 @@ SYM_KEYS = (*FIXTURE_KEYS, *BLOCKS)
 # ------------------------------------------------------------------------------- layout
 # Table slots: two rows (x) of three (y), clear of the drawer (y < -0.32) and the button
 # (y > 0.39), and far enough from the base (x >= 0.3 after a push's drift) for a top-down grasp.
-# The sliding cabinet's compartment: x 0.575-0.745, |y| < 0.285 (scene.py); three slots inside
+# The sliding cabinet's compartment: x 0.575-0.745, |y| < 0.285 (mjcf.py); three slots inside
 # it. One position on the open drawer's bottom.
 TABLE_SLOTS = np.array(
     [[0.32, -0.13], [0.32, 0.07], [0.32, 0.27], [0.47, -0.13], [0.47, 0.07], [0.47, 0.27]],

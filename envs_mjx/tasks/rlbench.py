@@ -50,6 +50,7 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
+from envs_mjx import mjcf
 from envs_mjx import scene as scene_lib
 from envs_mjx.control import home_action
 from envs_mjx.registry import register
@@ -140,7 +141,7 @@ KNIFE_HALF_HEIGHT = 0.01  # the handle's half height: its axis is this high abov
 STAND_HALF = 0.057  # outer half width of the umbrella stand
 UMBRELLA_LENGTH = 0.35  # tip (umbrella origin) to the top of the handle, along its z axis
 UMBRELLA_GRASP_Z = 0.31  # umbrella-frame z the expert grips (the handle spans 0.285 .. 0.35)
-CUP_WALL_OFFSET = scene_lib.CUP_HALF - scene_lib.CUP_WALL  # cup centre -> a wall's mid-plane
+CUP_WALL_OFFSET = mjcf.CUP_HALF - mjcf.CUP_WALL  # cup centre -> a wall's mid-plane
 
 # Reset layout (world frame, see envs_mjx.scene): regions whose footprints never overlap, at any
 # turn in range (cups: y >= -0.05; knife: -0.28 <= y <= -0.07; board: y <= -0.30; stand: y >= 0.27).
@@ -167,7 +168,7 @@ def _leaning_umbrella(stand: jax.Array, corner: jax.Array, tip: jax.Array):
     c, s = jnp.cos(stand[2]), jnp.sin(stand[2])
     rot = jnp.array([[c, -s], [s, c]])
     lean = rot @ (signs * _CANOPY_CORNER - tip)  # tip -> canopy axis at the rim, world frame
-    rim = scene_lib.UMBRELLA_STAND_HEIGHT
+    rim = mjcf.UMBRELLA_STAND_HEIGHT
     tilt = jnp.arctan2(jnp.linalg.norm(lean), rim)
     heading = jnp.arctan2(lean[1], lean[0])
     axis = jnp.stack([-jnp.sin(heading), jnp.cos(heading), 0.0 * heading])
@@ -443,7 +444,7 @@ class RLBenchEnv(SceneTaskEnv):
         points = pos + z[:, None] * rot[:, 2]
         centre, stand_rot = self._frame(data, "umbrella_stand")
         lo = (-STAND_HALF, -STAND_HALF, -0.01)
-        hi = (STAND_HALF, STAND_HALF, scene_lib.UMBRELLA_STAND_HEIGHT)
+        hi = (STAND_HALF, STAND_HALF, mjcf.UMBRELLA_STAND_HEIGHT)
         return jnp.any(_in_box(points, centre, stand_rot, lo, hi))
 
     def symbolic(self, data: mjx.Data, info: dict) -> Sym:
