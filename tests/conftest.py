@@ -3,7 +3,10 @@
 XLA_FLAGS must be set before JAX initialises its backends, hence at import time here.
 """
 
+import fcntl
 import os
+import shutil
+from pathlib import Path
 
 os.environ["XLA_FLAGS"] = (
     os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8"
@@ -33,35 +36,50 @@ TINY_DATA_ARGS = [
 ]  # fmt: skip
 
 
+def _build_once(tmp_path_factory, name: str, build) -> Path:
+    """`build(directory)` once per test session, even under pytest-xdist: in the workers' common
+    temporary directory, under a file lock (the other workers wait, then reuse it)."""
+    shared = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        shared = shared.parent
+    root = shared / name
+    with open(shared / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not (shared / f"{name}.done").exists():
+            if root.exists():
+                shutil.rmtree(root)  # a build that failed part-way in another worker
+            build(root)
+            (shared / f"{name}.done").touch()
+    return root
+
+
 @pytest.fixture(scope="session")
 def tiny_dataset(tmp_path_factory):
     """(directory, dataset_info) of the tiny generated dataset."""
     from experiments import generate_data
+    from vla3d_jax.data.pipeline import dataset_info
 
-    out = tmp_path_factory.mktemp("tiny_dataset") / "data"
-    return out, generate_data.main([*TINY_DATA_ARGS, "--out", str(out)])
+    out = _build_once(
+        tmp_path_factory,
+        "tiny_dataset",
+        lambda d: generate_data.main([*TINY_DATA_ARGS, "--out", str(d)]),
+    )
+    return out, dataset_info(out)
 
 
 @pytest.fixture(scope="session")
 def world_model_runs(tiny_dataset, tmp_path_factory):
     """The whole debug pipeline on the tiny dataset, every stage trained 2 steps
     (`experiments.world_model.debug_pipeline`): the root holding the runs llm/, vae/, rgbd/,
-    point/ and align/. Shared by the alignment and world-model tests, and built once per session
-    even under pytest-xdist (in the workers' common temporary directory, under a file lock)."""
-    import fcntl
-
+    point/ and align/. Shared by the diffusion, alignment and world-model tests, built once per
+    session."""
     from experiments.world_model import debug_pipeline
 
-    shared = tmp_path_factory.getbasetemp()
-    if os.environ.get("PYTEST_XDIST_WORKER"):
-        shared = shared.parent
-    root = shared / "world_model_runs"
-    with open(shared / "world_model_runs.lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        if not (root / "done").exists():
-            debug_pipeline(root, steps=2, data=tiny_dataset[0], progress=False)
-            (root / "done").touch()
-    return root
+    return _build_once(
+        tmp_path_factory,
+        "world_model_runs",
+        lambda d: debug_pipeline(d, steps=2, data=tiny_dataset[0], progress=False),
+    )
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -73,6 +91,19 @@ def _release_compiled_programs():
 
     jax.clear_caches()
     gc.collect()
+
+
+# Test files that read `world_model_runs`: one pytest-xdist group, so they run one after another
+# on one worker (the one that builds the pipeline) instead of a second worker idling on its lock.
+PIPELINE_FILES = ("test_align.py", "test_infer.py", "test_train_diffusion.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    """Under `--dist loadgroup`, every test file is its own group (module fixtures are built
+    once, on one worker) except `PIPELINE_FILES`, which share one."""
+    for item in items:
+        name = item.path.name
+        item.add_marker(pytest.mark.xdist_group("world_model" if name in PIPELINE_FILES else name))
 
 
 def pytest_report_header(config):

@@ -21,7 +21,6 @@ from envs_mjx.tasks import playtable as pt
 from vla3d_jax.eval import baselines, calvin, protocol
 from vla3d_jax.testing import assert_lowers
 
-pytestmark = pytest.mark.timeout(900)
 TASKS = pt.PLAYTABLE_TASKS
 
 

@@ -12,7 +12,7 @@ from conftest import TINY_DATA_ARGS as ARGS
 from experiments import generate_data
 from vla3d_jax.data import generate as gen
 from vla3d_jax.data import shards
-from vla3d_jax.data.pipeline import Loader, LoaderConfig
+from vla3d_jax.data.pipeline import Loader, LoaderConfig, dataset_info
 from vla3d_jax.sharding import MeshConfig, make_mesh
 from vla3d_jax.tokenizer import Tokenizer
 from vla3d_jax.tokens import parse_box
@@ -47,7 +47,8 @@ def test_generates_a_dataset(first):
 
 def test_rerun_gives_the_same_bytes(first, tmp_path):
     out, info = first
-    info2 = generate_data.main([*ARGS, "--out", str(tmp_path / "b")])
+    generate_data.main([*ARGS, "--out", str(tmp_path / "b")])
+    info2 = dataset_info(tmp_path / "b")
     assert _files(tmp_path / "b") == _files(out)
     assert info2["shards"] == info["shards"] and info2["statistics"] == info["statistics"]
 

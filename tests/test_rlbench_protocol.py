@@ -23,7 +23,6 @@ from vla3d_jax.eval import baselines, protocol
 from vla3d_jax.eval import rlbench as rbe
 from vla3d_jax.eval.rollout import byte_tokens
 
-pytestmark = pytest.mark.timeout(900)
 SEEN = ("knife", "umbrella", "cup")
 
 

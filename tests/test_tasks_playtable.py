@@ -31,7 +31,6 @@ T = len(pt.PLAYTABLE_TASKS)
 B = T  # one world per task in the shared batch
 TASK_IDS = jnp.arange(T, dtype=jnp.int32)
 EXPERT_STEPS = 200  # the slowest expert (place) succeeds by ~150 steps
-pytestmark = pytest.mark.timeout(900)
 
 
 @functools.cache

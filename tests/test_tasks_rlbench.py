@@ -27,7 +27,6 @@ PER_TASK = 2  # worlds per task in the shared batch
 B = PER_TASK * len(rlbench.TASKS)
 EXPERT_STEPS = 200  # every expert finishes well within this (slowest: the knife, ~125 steps)
 TASK_IDS = jnp.repeat(jnp.arange(len(rlbench.TASKS), dtype=jnp.int32), PER_TASK)
-pytestmark = pytest.mark.timeout(900)
 
 
 @functools.cache

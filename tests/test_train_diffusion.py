@@ -1,11 +1,12 @@
 """The diffusion stage on the tiny generated dataset: the autoencoder, the RGB-D and the point goal
-models each train through `run_diffusion` (the same debug runs, and so the same compiled programs,
-as the session's world-model pipeline), checkpoints describe themselves and resume exactly, a
-LoRA run moves only its adapters, the held-out report carries the copy baseline, and the train
-steps and samplers lower for TPU."""
+models of the session's debug pipeline (`world_model_runs`, trained through
+`experiments.train_diffusion`), checkpoints describe themselves and resume, a LoRA run moves only
+its adapters, the held-out report carries the copy baseline, and the train steps and samplers
+lower for TPU."""
 
 import dataclasses
 import json
+import shutil
 
 import jax
 import jax.numpy as jnp
@@ -25,24 +26,32 @@ from vla3d_jax.train import step as step_lib
 from vla3d_jax.train.pretrain import load_dataset_tokenizer
 from vla3d_jax.train.state import abstract_state
 
-pytestmark = pytest.mark.timeout(1200)  # the first test trains three models (cold compiles)
-STEPS = 2
+# The first test may build the session's debug pipeline: every stage compiled on CPU.
+pytestmark = pytest.mark.timeout(2400)
+STEPS = 2  # what `world_model_runs` trains each stage
 
 
 def _args(data, root, kind: str, steps: int = STEPS) -> list[str]:
-    """The world-model debug pipeline's arguments (same programs, shared compilation cache)."""
+    """The world-model debug pipeline's arguments for one stage."""
     args = ["--config", f"diffusion_{kind}_debug", "--data", str(data),
             "--workdir", str(root / kind), "--loop.no-progress",
             "--loop.num-steps", str(steps), "--loop.eval-every", "0"]  # fmt: skip
     return args + (["--vae-workdir", str(root / "vae")] if kind == "rgbd" else [])
 
 
+def _final_metrics(workdir) -> dict:
+    """Everything the run logged at its last step (train and held-out rows merged)."""
+    rows = [json.loads(x) for x in (workdir / "metrics.jsonl").read_text().splitlines()]
+    last = rows[-1]["step"]
+    return {k: v for r in rows if r["step"] == last for k, v in r.items()}
+
+
 @pytest.fixture(scope="module")
-def runs(tiny_dataset, tmp_path_factory):
-    data, _ = tiny_dataset
-    root = tmp_path_factory.mktemp("diffusion")
-    finals = {k: train_diffusion.main(_args(data, root, k)) for k in ("vae", "rgbd", "point")}
-    return root, data, finals
+def runs(world_model_runs, tiny_dataset):
+    """The session's debug runs of the autoencoder, the RGB-D and the point goal models (trained
+    through `experiments.train_diffusion` with `_args`). Tests that train further copy a run."""
+    root, data = world_model_runs, tiny_dataset[0]
+    return root, data, {k: _final_metrics(root / k) for k in ("vae", "rgbd", "point")}
 
 
 def _cfg(data, root, kind: str, **kw) -> diffusion.DiffusionConfig:
@@ -81,18 +90,19 @@ def test_rgbd_run_froze_the_autoencoder_it_was_given(runs):
     assert assets["model_config"]["vae"]["scaling_factor"] == assets["sources"]["latent_scale"]
 
 
-def test_resume_continues_to_the_step_count_and_refuses_a_used_workdir(runs):
+def test_resume_continues_to_the_step_count_and_refuses_a_used_workdir(runs, tmp_path):
     root, data, _ = runs
+    shutil.copytree(root / "point", tmp_path / "point")
     with pytest.raises(FileExistsError, match="--resume"):
-        train_diffusion.main(_args(data, root, "point"))
+        train_diffusion.main(_args(data, tmp_path, "point"))
     final = diffusion.run_diffusion(
-        _cfg(data, root, "point", resume=True, eval_batches=0,
-             loop=dataclasses.replace(_cfg(data, root, "point").loop, num_steps=STEPS + 1,
+        _cfg(data, tmp_path, "point", resume=True, eval_batches=0,
+             loop=dataclasses.replace(_cfg(data, tmp_path, "point").loop, num_steps=STEPS + 1,
                                       progress=False, eval_every=0)),
     )  # fmt: skip
     assert np.isfinite(final["loss"])
-    assert ckpt_lib.Checkpointer(root / "point" / "checkpoints").latest_step() == STEPS + 1
-    rows = [json.loads(x) for x in (root / "point" / "metrics.jsonl").read_text().splitlines()]
+    assert ckpt_lib.Checkpointer(tmp_path / "point" / "checkpoints").latest_step() == STEPS + 1
+    rows = [json.loads(x) for x in (tmp_path / "point" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows if r.get("loss") is not None][-2:] == [STEPS, STEPS + 1]
 
 
@@ -144,22 +154,22 @@ def test_sample_shapes_and_determinism(runs):
         assert not np.array_equal(varied[0], varied[2])  # another key, other noise
 
 
-def test_lora_run_moves_only_adapters(runs):
+def test_lora_run_moves_only_adapters(runs, tmp_path):
     root, data, _ = runs
     base = _cfg(data, root, "point")
     cfg = dataclasses.replace(
-        base, workdir=str(root / "lora"), init_from=str(root / "point"), lora_rank=2,
+        base, workdir=str(tmp_path / "lora"), init_from=str(root / "point"), lora_rank=2,
         eval_batches=0, loop=dataclasses.replace(base.loop, num_steps=1, progress=False),
     )  # fmt: skip
     assert np.isfinite(diffusion.run_diffusion(cfg)["loss"])
-    src, tuned = _flat(root / "point"), _flat(root / "lora")
+    src, tuned = _flat(root / "point"), _flat(tmp_path / "lora")
     adapters = [k for k in tuned if k[-1] in ("lora_a", "lora_b")]
     assert adapters and any(np.any(tuned[k] != 0) for k in adapters if k[-1] == "lora_b")
     for key, value in tuned.items():
         if key[-1] not in ("lora_a", "lora_b"):
             original = src[tuple(k for k in key if k != "base")]
             assert np.array_equal(value.view(np.uint8), original.view(np.uint8)), key
-    model, _ = diffusion.model_from_checkpoint(root / "lora")
+    model, _ = diffusion.model_from_checkpoint(tmp_path / "lora")
     assert lora.adapters(model)
 
 
