@@ -365,6 +365,9 @@ def _untile(camera: Camera, x: jax.Array) -> jax.Array:
     return x.reshape(views, ny * th, nx * tw)[:, : cfg.height, : cfg.width]
 
 
+ACCELERATOR_RAYS = 1 << 24  # rays per rendering pass on a GPU or TPU (render_batch's chunk)
+
+
 def render_batch(
     camera: Camera,
     m: mjx.Model,
@@ -376,17 +379,21 @@ def render_batch(
     """`render` over a batch of worlds: `d` with a leading axis B, `rgba` [ngeom, C] shared or
     [B, ngeom, C], `jitter` [B, V, 4, 4]; every output gains a leading B axis.
 
-    Worlds are rendered `chunk` at a time (`lax.map`), all at once when `chunk` is None on an
-    accelerator. On CPU the default is 1 world at a time: a batch's working set falls out of
-    cache, and under vmap the culling of geoms per tile cannot skip work (it becomes a select),
-    so one world at a time is several times faster per world.
+    Worlds are rendered `chunk` at a time (`lax.map`). The default on an accelerator is as many
+    worlds as hold `ACCELERATOR_RAYS` rays: XLA keeps several per-ray intermediates of the
+    unrolled caster alive, and 4096 worlds of two 128x128 views at once asked an H100 for 60 GiB.
+    On CPU the default is 1 world at a time: a batch's working set falls out of cache, and under
+    vmap the culling of geoms per tile cannot skip work (it becomes a select), so one world at a
+    time is several times faster per world.
     """
     if chunk is None:
-        chunk = 1 if jax.default_backend() == "cpu" else None
+        rays = camera.num_views * camera.cfg.height * camera.cfg.width
+        chunk = 1 if jax.default_backend() == "cpu" else max(1, ACCELERATOR_RAYS // rays)
     rgba = camera.geom_rgba if rgba is None else rgba
     shared = jnp.ndim(rgba) == 2
     fn = lambda args: render(camera, m, args[0], rgba if shared else args[1], args[2])  # noqa: E731
     xs = (d, None if shared else rgba, jitter)
     if chunk == 1:  # not batch_size=1: that vmaps chunks of 1, turning culling's cond to select
         return jax.lax.map(fn, xs)
-    return jax.lax.map(fn, xs, batch_size=chunk or jax.tree.leaves(d)[0].shape[0])
+    batch = jax.tree.leaves(d)[0].shape[0]
+    return jax.lax.map(fn, xs, batch_size=min(chunk or batch, batch))
