@@ -30,9 +30,10 @@ class BiasedT5(t5.T5):
 
 
 @functools.cache
-def setup(head_scale: float = 0.25, eos_bias: float = 0.0):
-    """A random tiny model with a softened head (so beams disagree), its encoder output and
-    a jitted full teacher-forced decode (log-probs) for the references. Params are a pure dict."""
+def setup(head_scale: float = 1.4, eos_bias: float = 0.0):
+    """A random tiny model with a scaled head (logits of std ~1.4, so beams disagree), its
+    encoder output and a jitted full teacher-forced decode (log-probs) for the references.
+    Params are a pure dict."""
     graphdef, params = nnx.split(BiasedT5(CFG, rngs=nnx.Rngs(0)))
     params = nnx.to_pure_dict(params)
     params["lm_head"]["kernel"] *= head_scale

@@ -272,10 +272,12 @@ class T5(nnx.Module):
         )
         self.encoder = Stack(cfg, EncoderBlock, cfg.num_encoder_layers, rngs=rngs)
         self.decoder = Stack(cfg, DecoderBlock, cfg.num_decoder_layers, rngs=rngs)
+        # Fan-in scaled as in t5x (variance_scaling(1, "fan_in")), so initial logits have unit
+        # scale; HF's std 1.0 gives logits of std sqrt(d_model) and initial losses near 70.
         self.lm_head = Dense(
             cfg.d_model,
             cfg.vocab_size,
-            std=1.0,
+            std=cfg.d_model**-0.5,
             rngs=rngs,
             dtype=cfg.dtype,
             param_dtype=cfg.param_dtype,
