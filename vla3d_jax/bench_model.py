@@ -297,8 +297,11 @@ def bench_train(cfg: TrainBench) -> dict[str, Any]:
     """Time `cfg.steps` train steps after the compile and `cfg.warmup` steps; print a table and
     return the results (FLOPs, MFU and memory are per device)."""
     cfg = cfg.resolved()
+    t0 = time.perf_counter()
     prog = train_program(cfg)
+    print(f"model, optimiser state and batch built in {time.perf_counter() - t0:.1f} s", flush=True)
     compiled, compile_s = _compile(prog.step, prog.state, prog.batch, prog.rng)
+    print(f"train step compiled in {compile_s:.1f} s", flush=True)
     flops = counted_flops(compiled)
     state = prog.state
 
