@@ -48,8 +48,11 @@ def test_run_logs_every_loss_term_and_describes_its_sources(world_model_runs):
     ]
     train = [r for r in rows if "loss" in r]
     assert train and all(np.isfinite(r["loss"]) for r in train)
-    for key in ("lm_loss", "rgbd_loss", "point_loss", "rgbd_samples", "point_samples", "accuracy"):
+    for key in ("lm_loss", "rgbd_samples", "point_samples", "accuracy"):
         assert key in train[-1], key
+    for name in ("rgbd", "point"):  # a loss over no samples is left out, not logged as 0
+        assert any(f"{name}_loss" in r for r in train), name
+        assert all((f"{name}_loss" in r) == (r[f"{name}_samples"] > 0) for r in train), name
     assert any("eval/loss" in r and np.isfinite(r["eval/loss"]) for r in rows)
     assets = ckpt_lib.restore_assets(world_model_runs / "align/checkpoints")
     assert assets["rgbd"]["kind"] == "rgbd" and assets["point"]["kind"] == "point"

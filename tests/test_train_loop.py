@@ -276,3 +276,24 @@ def test_empty_iterator_is_an_error(tmp_path, mesh):
 class _Empty(ArrayIterator):
     def __next__(self):
         raise StopIteration
+
+
+def test_means_are_weighted_by_their_counts_and_empty_ones_dropped():
+    batches = [
+        {"loss": 2.0, "accuracy": 0.5, "tokens": 10.0, "loss_a": 1.0, "tokens_a": 10.0,
+         "loss_b": 0.0, "tokens_b": 0.0, "rgbd_loss": 0.0, "rgbd_samples": 0.0, "mae": 4.0},
+        {"loss": 4.0, "accuracy": 1.0, "tokens": 30.0, "loss_a": 3.0, "tokens_a": 20.0,
+         "loss_b": 5.0, "tokens_b": 10.0, "rgbd_loss": 6.0, "rgbd_samples": 2.0, "mae": 2.0},
+    ]  # fmt: skip
+    mean = metrics_log.weighted_mean(batches)
+    assert mean["loss"] == 3.0 and mean["mae"] == 3.0  # no count: equal weight per batch
+    assert mean["accuracy"] == pytest.approx((0.5 * 10 + 30) / 40)
+    assert mean["loss_a"] == pytest.approx((10 + 60) / 30)
+    assert mean["loss_b"] == 5.0 and mean["rgbd_loss"] == 6.0  # the empty batch does not count
+    assert metrics_log.weighted_mean([batches[0]]).keys() == {
+        "loss", "accuracy", "tokens", "loss_a", "tokens_a", "tokens_b", "rgbd_samples", "mae"
+    }  # fmt: skip
+    assert (
+        metrics_log.without_empty(batches[0]).keys()
+        == metrics_log.weighted_mean([batches[0]]).keys()
+    )

@@ -111,8 +111,9 @@ def token_metrics(
     logits: jax.Array, targets: jax.Array, mask: jax.Array, family: jax.Array
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """Cross-entropy (float32) averaged over the answer tokens where `mask` is True, with token
-    accuracy, the token count and, per task family, its mean loss (`loss_<family>`, 0 when the
-    batch has none) and token count (`tokens_<family>`, to weight averages over batches).
+    accuracy, the token count and, per task family, its mean loss (`loss_<family>`, a
+    placeholder 0 when the batch has none: `metrics_log.without_empty` drops it) and token count
+    (`tokens_<family>`, which `metrics_log.weighted_mean` weights averages over batches by).
 
     logits: [B, T, V], targets: [B, T] int, mask: [B, T] bool, family: [B] int.
     """

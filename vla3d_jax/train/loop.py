@@ -103,9 +103,10 @@ def held_out_eval(
     mesh: Mesh,
     seed: int = 0,
 ) -> EvalFn:
-    """An `EvalFn` averaging `loss_fn`'s metrics (equal weight per batch) over the held-out
-    batches `batches()` yields (a fresh iterable each call, so every evaluation sees the same
-    data), with a fixed rng per batch index."""
+    """An `EvalFn` averaging `loss_fn`'s metrics over the held-out batches `batches()` yields
+    (a fresh iterable each call, so every evaluation sees the same data), with a fixed rng per
+    batch index. Means with a count (`metrics_log.count_key`) are weighted by it, the rest get
+    equal weight per batch."""
     # Keyed by identity: a run passes the same graphdef every time, and graphdefs of models
     # holding lists in their attributes (e.g. conv padding) are not hashable.
     jitted: list[tuple[nnx.GraphDef, Callable]] = []
@@ -123,16 +124,13 @@ def held_out_eval(
     def eval_fn(graphdef: nnx.GraphDef, state: TrainState) -> dict[str, float]:
         step = step_for(graphdef, state)
         base = jax.random.key(seed)
-        totals: dict[str, float] = {}
-        count = 0
+        records = []
         for i, batch in enumerate(batches()):
             metrics = step(state, sharding.shard_batch(batch, mesh), jax.random.fold_in(base, i))
-            for name, value in metrics_log.to_host(metrics).items():
-                totals[name] = totals.get(name, 0.0) + value
-            count += 1
-        if count == 0:
+            records.append(metrics_log.to_host(metrics))
+        if not records:
             raise ValueError("held-out evaluation got no batches from batches()")
-        return {name: total / count for name, total in totals.items()}
+        return metrics_log.weighted_mean(records)
 
     return eval_fn
 
@@ -246,8 +244,8 @@ def train(
                     now = time.perf_counter()
                     rate = (step - last_log[0]) / max(now - last_log[1], 1e-9)
                     last_log = (step, now)
-                    record = writer.write(step, {**metrics, "steps_per_sec": rate})
-                    final = metrics_log.to_host(metrics)
+                    final = metrics_log.without_empty(metrics_log.to_host(metrics))
+                    record = writer.write(step, {**final, "steps_per_sec": rate})
                     progress.update(step, record["loss"])
                 else:
                     progress.update(step)

@@ -11,7 +11,7 @@ no TensorFlow); a resumed run's writer purges the events past the restored step.
 import json
 import math
 import time
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +40,48 @@ def to_host(metrics: Mapping[str, Any]) -> dict[str, float]:
             raise ValueError(f"metric {name!r} must be a scalar, got shape {value.shape}")
         out[name] = float(value)
     return out
+
+
+def count_key(name: str, metrics: Mapping[str, Any]) -> str | None:
+    """The count metric `name` is a mean over, if `metrics` has it: `tokens` for `accuracy`,
+    `tokens_<x>` for `loss_<x>` (one task family's loss), `<p>_samples` for any other `<p>_...`
+    (e.g. `rgbd_loss` over the `rgbd_samples` of the alignment stage); else None."""
+    prefix = name.split("_", 1)[0]
+    if name == "accuracy":
+        key = "tokens"
+    elif name.startswith("loss_"):
+        key = "tokens_" + name.removeprefix("loss_")
+    elif "_" in name and not name.endswith("_samples"):
+        key = f"{prefix}_samples"
+    else:
+        return None
+    return key if key in metrics else None
+
+
+def without_empty(metrics: Mapping[str, float]) -> dict[str, float]:
+    """`metrics` less the means over nothing (a family absent from the batch has count 0 and a
+    placeholder mean of 0, which must not reach a log or a curve)."""
+    return {
+        name: value
+        for name, value in metrics.items()
+        if (key := count_key(name, metrics)) is None or metrics[key] > 0
+    }
+
+
+def weighted_mean(records: Iterable[Mapping[str, float]]) -> dict[str, float]:
+    """Metrics averaged over records (batches): a mean with a count (`count_key`) weighted by
+    that count, so `loss_<family>` is that family's mean over all of its tokens; every other
+    metric with equal weight per record. Means whose count is 0 in every record are left out."""
+    sums: dict[str, float] = {}
+    weights: dict[str, float] = {}
+    for record in records:
+        for name, value in record.items():
+            key = count_key(name, record)
+            w = 1.0 if key is None else record[key]
+            if w > 0:
+                sums[name] = sums.get(name, 0.0) + w * value
+            weights[name] = weights.get(name, 0.0) + w
+    return {name: sums[name] / weights[name] for name in sums if weights[name] > 0}
 
 
 def _json_value(value: float) -> float | None:
