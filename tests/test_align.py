@@ -50,10 +50,11 @@ def test_run_logs_every_loss_term_and_describes_its_sources(world_model_runs):
     assert train and all(np.isfinite(r["loss"]) for r in train)
     for key in ("lm_loss", "rgbd_samples", "point_samples", "accuracy"):
         assert key in train[-1], key
+    evals = [r for r in rows if "eval/loss" in r]
+    assert evals and all(np.isfinite(r["eval/loss"]) for r in evals)
     for name in ("rgbd", "point"):  # a loss over no samples is left out, not logged as 0
-        assert any(f"{name}_loss" in r for r in train), name
         assert all((f"{name}_loss" in r) == (r[f"{name}_samples"] > 0) for r in train), name
-    assert any("eval/loss" in r and np.isfinite(r["eval/loss"]) for r in rows)
+        assert all(np.isfinite(r[f"eval/{name}_loss"]) for r in evals), name
     assets = ckpt_lib.restore_assets(world_model_runs / "align/checkpoints")
     assert assets["rgbd"]["kind"] == "rgbd" and assets["point"]["kind"] == "point"
     assert assets["config"]["condition"] == "projector" and assets["llm"]["config"]["model"]
