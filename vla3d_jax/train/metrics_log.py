@@ -46,13 +46,12 @@ def count_key(name: str, metrics: Mapping[str, Any]) -> str | None:
     """The count metric `name` is a mean over, if `metrics` has it: `tokens` for `accuracy`,
     `tokens_<x>` for `loss_<x>` (one task family's loss), `<p>_samples` for any other `<p>_...`
     (e.g. `rgbd_loss` over the `rgbd_samples` of the alignment stage); else None."""
-    prefix = name.split("_", 1)[0]
     if name == "accuracy":
         key = "tokens"
     elif name.startswith("loss_"):
         key = "tokens_" + name.removeprefix("loss_")
     elif "_" in name and not name.endswith("_samples"):
-        key = f"{prefix}_samples"
+        key = name.split("_", 1)[0] + "_samples"
     else:
         return None
     return key if key in metrics else None
@@ -80,8 +79,8 @@ def weighted_mean(records: Iterable[Mapping[str, float]]) -> dict[str, float]:
             w = 1.0 if key is None else record[key]
             if w > 0:
                 sums[name] = sums.get(name, 0.0) + w * value
-            weights[name] = weights.get(name, 0.0) + w
-    return {name: sums[name] / weights[name] for name in sums if weights[name] > 0}
+                weights[name] = weights.get(name, 0.0) + w
+    return {name: total / weights[name] for name, total in sums.items()}
 
 
 def _json_value(value: float) -> float | None:
