@@ -87,9 +87,29 @@ def diffusers_kwargs(unet: Any, sample_size: int) -> dict[str, Any]:
     )  # fmt: skip
 
 
+def jax_unet_result(path: str, batch: int) -> dict[str, Any]:
+    """The UNet training part of a `bench diffusion` JSON, checked before any work is done."""
+    if not Path(path).is_file():
+        raise SystemExit(
+            f"--jax-json {path}: no such file (write it with `bench diffusion --json`)"
+        )
+    ours = json.loads(Path(path).read_text())
+    if ours.get("benchmark") != "diffusion":
+        raise SystemExit(f"--jax-json {path}: not a `bench diffusion` result")
+    unet = ours.get("train", {}).get("unet")
+    if unet is None:
+        raise SystemExit(f"--jax-json {path}: has no train.unet result (run it with --parts unet)")
+    if unet["batch"] != batch:
+        raise SystemExit(
+            f"--jax-json {path}: batch {unet['batch']} there, {batch} here; use the same sizes"
+        )
+    return unet
+
+
 def run(cfg: TorchUNetBench) -> dict[str, Any]:
     torch, diffusers = _import_torch()
     jcfg = cfg.jax_bench()
+    ours = jax_unet_result(cfg.jax_json, jcfg.batch_size) if cfg.jax_json else None
     mcfgs = bench_diffusion.model_configs(jcfg)
     unet = mcfgs["rgbd"].unet
     side = jcfg.image_size // mcfgs["vae"].downsample_factor
@@ -140,13 +160,12 @@ def run(cfg: TorchUNetBench) -> dict[str, Any]:
         "batch": b,
         "step_s": {"mean_s": mean, "p50_s": sorted(times)[len(times) // 2]},
         "samples_per_s": b / mean,
-        "final_loss": float(loss),
+        "final_loss": float(loss.detach()),
     }
     rows = [("model", f"diffusers UNet2DConditionModel, {params / 1e6:.2f}M params"),
             ("device", result["device"]), ("batch x latents", f"{b} x {side}x{side}x16"),
             ("step ms (mean)", f"{mean * 1e3:.2f}"), ("samples/s", f"{b / mean:.1f}")]  # fmt: skip
-    if cfg.jax_json:
-        ours = json.loads(Path(cfg.jax_json).read_text())["train"]["unet"]
+    if ours is not None:
         result["jax_samples_per_s"] = ours["images_per_s"]
         result["ratio_jax_over_torch"] = ours["images_per_s"] / (b / mean)
         rows.append(("JAX / PyTorch samples/s", f"{result['ratio_jax_over_torch']:.2f}"))

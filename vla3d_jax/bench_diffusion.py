@@ -13,6 +13,7 @@ compute in the preset's dtype (bfloat16 on accelerators). "images/s" counts, per
 """
 
 import dataclasses
+from pathlib import Path
 from typing import Any
 
 import jax
@@ -32,6 +33,7 @@ from vla3d_jax.bench_model import (
     peak_flops,
 )
 from vla3d_jax.models.diffusion.goal import fake_frames
+from vla3d_jax.runtime import write_json
 from vla3d_jax.train import diffusion as diff
 from vla3d_jax.train import state as state_lib
 from vla3d_jax.train import step as step_lib
@@ -217,10 +219,6 @@ def bench_diffusion(cfg: DiffusionBench) -> dict[str, Any]:
     cfg = cfg.resolved()
     mcfgs = model_configs(cfg)
     train, sample = {}, {}
-    for part in cfg.parts:
-        train[part] = bench_train_part(part, cfg, mcfgs)
-        if part in ("rgbd", "point"):
-            sample[part] = bench_sample_part(part, cfg, mcfgs)
     result = {
         "benchmark": "diffusion",
         "config": dataclasses.asdict(cfg),
@@ -231,23 +229,35 @@ def bench_diffusion(cfg: DiffusionBench) -> dict[str, Any]:
         "timing": "fixed fake batches resident on the device, outputs blocked on; train steps "
         f"include the AdamW update; compute {cfg.dtype}, params float32",
     }
-    rows = [
-        ("preset", f"{cfg.preset}, compute {cfg.dtype}, {cfg.image_size}x{cfg.image_size} images"),
-        ("hardware", result["hardware"]["device"]),
-    ]
-    for part, r in train.items():
+    print(f"preset {cfg.preset}, compute {cfg.dtype}, {cfg.image_size}x{cfg.image_size} images, "
+          f"on {result['hardware']['device']}", flush=True)  # fmt: skip
+    rows = []
+    # Each part is printed and, with --json, saved as soon as it is timed: a run cut short
+    # (cold compiles of every part add up) keeps what it measured, marked incomplete.
+    for part in cfg.parts:
+        r = train[part] = bench_train_part(part, cfg, mcfgs)
         mfu = None if r["mfu"] is None else 100 * r["mfu"]
         rows.append((
             f"train {part} (batch {r['batch']}, {r['params'] / 1e6:.1f}M params)",
             f"{r['step_s']['mean_s'] * 1e3:.1f} ms/step, {r['images_per_s']:.1f} images/s, "
             f"MFU {_fmt(mfu, '.1f')}%, compile {r['compile_s']:.1f} s",
         ))  # fmt: skip
-    for part, by_batch in sample.items():
-        for b, r in by_batch.items():
-            rows.append((
-                f"sample {part} b={b} ({cfg.sample_steps} DDIM steps)",
-                f"{r['mean_s'] * 1e3:.1f} ms (p50 {r['p50_s'] * 1e3:.1f}), "
-                f"{r['samples_per_s']:.1f} goals/s",
-            ))  # fmt: skip
+        _progress(cfg, result, rows[-1])
+        if part in ("rgbd", "point"):
+            sample[part] = bench_sample_part(part, cfg, mcfgs)
+            for b, r in sample[part].items():
+                rows.append((
+                    f"sample {part} b={b} ({cfg.sample_steps} DDIM steps)",
+                    f"{r['mean_s'] * 1e3:.1f} ms (p50 {r['p50_s'] * 1e3:.1f}), "
+                    f"{r['samples_per_s']:.1f} goals/s, compile {r['compile_s']:.1f} s",
+                ))  # fmt: skip
+                _progress(cfg, result, rows[-1])
     _print_table(rows)
     return result
+
+
+def _progress(cfg: DiffusionBench, result: dict[str, Any], row: tuple[str, str]) -> None:
+    print(f"  done: {row[0]}: {row[1]}", flush=True)
+    if cfg.json:
+        Path(cfg.json).parent.mkdir(parents=True, exist_ok=True)
+        write_json(cfg.json, {**result, "incomplete": True})
