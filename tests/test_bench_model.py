@@ -19,7 +19,7 @@ from vla3d_jax.models import t5 as t5_lib
 from vla3d_jax.testing import assert_lowers
 
 TINY = dict(preset="debug", prompt_len=8, warmup=1)
-TRAIN = bm.TrainBench(batch_size=2, answer_len=8, steps=2, **TINY)
+TRAIN = bm.TrainBench(batch_size=2, answer_len=8, steps=2, peak_flops=1e12, **TINY)
 INFER = bm.InferBench(
     action_units=2, max_len=20, runs=2, throughput_batch=2, num_beams=2, param_dtype="bfloat16",
     **TINY,
@@ -47,7 +47,13 @@ def test_bench_train_smoke(capsys):
     assert r["t5_params"] < r["params"]  # the encoder and Q-Former come on top
     # The counted program holds the whole model: more than the T5's analytic matmuls.
     assert r["flops_per_step"] > r["t5_analytic_flops_per_step"]["total"] > 0
-    assert r["mfu"] is None and r["peak_flops"] is None  # CPU: no peak to compare with
+    # CPU has no peak of its own; the one given is used for both MFUs.
+    seconds = r["step_s"]["mean_s"]
+    assert r["peak_flops"] == 1e12
+    assert r["mfu"] == pytest.approx(r["flops_per_step"] / seconds / 1e12)
+    assert r["mfu_t5_analytic"] == pytest.approx(
+        r["t5_analytic_flops_per_step"]["total"] / seconds / 1e12
+    )
     assert "tokens/s" in capsys.readouterr().out
 
 

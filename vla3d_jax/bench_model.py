@@ -337,6 +337,11 @@ def bench_train(cfg: TrainBench) -> dict[str, Any]:
         "flops_per_s": flops / seconds,
         "peak_flops": peak,
         "mfu": None if peak is None else flops / seconds / peak,
+        # XLA's GPU cost analysis leaves out FLOPs it hands to library kernels, so the count
+        # can fall below the model's; the analytic T5 count is the comparable one (PyTorch too).
+        "mfu_t5_analytic": None
+        if peak is None
+        else analytic["total"] / cfg.devices / seconds / peak,
         "peak_memory_bytes": _peak_memory(device),
         "final_loss": loss,
     }
@@ -354,6 +359,8 @@ def bench_train(cfg: TrainBench) -> dict[str, Any]:
         ("GFLOP/step T5 analytic 6ND+attn", f"{analytic['total'] / cfg.devices / 1e9:.2f}"),
         ("TFLOP/s", f"{flops / seconds / 1e12:.3f}"),
         ("MFU % (bf16 dense peak)", _fmt(None if peak is None else 100 * result["mfu"], ".1f")),
+        ("MFU % (T5 analytic FLOPs)",
+         _fmt(None if peak is None else 100 * result["mfu_t5_analytic"], ".1f")),
         ("peak memory GiB", _fmt(None if mem is None else mem / 2**30, ".2f")),
         ("loss after the steps", f"{loss:.4f}"),
     ])  # fmt: skip
