@@ -337,8 +337,9 @@ def bench_train(cfg: TrainBench) -> dict[str, Any]:
         "flops_per_s": flops / seconds,
         "peak_flops": peak,
         "mfu": None if peak is None else flops / seconds / peak,
-        # XLA's GPU cost analysis leaves out FLOPs it hands to library kernels, so the count
-        # can fall below the model's; the analytic T5 count is the comparable one (PyTorch too).
+        # On GPU, XLA's cost analysis counted fewer FLOPs than the T5 alone has (presumably it
+        # skips library calls), so MFU from the analytic T5 count (a lower bound for the whole
+        # model: the encoder and Q-Former are left out) is the one to compare with PyTorch's.
         "mfu_t5_analytic": None
         if peak is None
         else analytic["total"] / cfg.devices / seconds / peak,
