@@ -13,10 +13,8 @@ It covers the T5 part only (no 3D encoder, no Q-Former): compare it with `bench 
 """
 
 import dataclasses
-import json
 import os
 import time
-from pathlib import Path
 from typing import Any
 
 import tyro
@@ -187,11 +185,7 @@ def run(cfg: TorchT5Bench) -> dict[str, Any]:
 
 def _compare(path: str, result: dict, sizes: bench_model.TrainBench) -> dict[str, Any]:
     """Step-time ratio against our `bench train` JSON; refuses results of other sizes."""
-    if not Path(path).is_file():
-        raise SystemExit(f"--jax-json {path}: no such file (write it with `bench train --json`)")
-    ours = json.loads(Path(path).read_text())
-    if ours.get("benchmark") != "train":
-        raise SystemExit(f"--jax-json {path}: not a `bench train` result")
+    ours = bench_model.load_result(path, "train")
     theirs = ours["config"]
     for name in ("preset", "batch_size", "prompt_len", "answer_len"):
         if theirs.get(name) != getattr(sizes, name):

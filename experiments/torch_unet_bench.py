@@ -14,14 +14,12 @@ and `diffusers`, which are not dependencies of this project: install them beside
 """
 
 import dataclasses
-import json
 import time
-from pathlib import Path
 from typing import Any
 
 import tyro
 
-from vla3d_jax import bench_diffusion
+from vla3d_jax import bench_diffusion, bench_model
 from vla3d_jax.runtime import write_json
 
 
@@ -89,14 +87,7 @@ def diffusers_kwargs(unet: Any, sample_size: int) -> dict[str, Any]:
 
 def jax_unet_result(path: str, batch: int) -> dict[str, Any]:
     """The UNet training part of a `bench diffusion` JSON, checked before any work is done."""
-    if not Path(path).is_file():
-        raise SystemExit(
-            f"--jax-json {path}: no such file (write it with `bench diffusion --json`)"
-        )
-    ours = json.loads(Path(path).read_text())
-    if ours.get("benchmark") != "diffusion":
-        raise SystemExit(f"--jax-json {path}: not a `bench diffusion` result")
-    unet = ours.get("train", {}).get("unet")
+    unet = bench_model.load_result(path, "diffusion").get("train", {}).get("unet")
     if unet is None:
         raise SystemExit(f"--jax-json {path}: has no train.unet result (run it with --parts unet)")
     if unet["batch"] != batch:

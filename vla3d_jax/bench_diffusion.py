@@ -229,9 +229,11 @@ def bench_diffusion(cfg: DiffusionBench) -> dict[str, Any]:
         "timing": "fixed fake batches resident on the device, outputs blocked on; train steps "
         f"include the AdamW update; compute {cfg.dtype}, params float32",
     }
-    print(f"preset {cfg.preset}, compute {cfg.dtype}, {cfg.image_size}x{cfg.image_size} images, "
-          f"on {result['hardware']['device']}", flush=True)  # fmt: skip
-    rows = []
+    rows = [
+        ("preset", f"{cfg.preset}, compute {cfg.dtype}, {cfg.image_size}x{cfg.image_size} images"),
+        ("hardware", result["hardware"]["device"]),
+    ]
+    print(f"{rows[0][1]}, on {rows[1][1]}", flush=True)
     # Each part is printed and, with --json, saved as soon as it is timed: a run cut short
     # (cold compiles of every part add up) keeps what it measured, marked incomplete.
     for part in cfg.parts:

@@ -9,8 +9,10 @@ with the persistent compilation cache warm they are cache loads.
 """
 
 import dataclasses
+import json
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import jax
@@ -219,6 +221,19 @@ def _peak_memory(device: jax.Device) -> int | None:
 
 def _fmt(x: float | None, spec: str) -> str:
     return "n/a" if x is None else format(x, spec)
+
+
+def load_result(path: str, benchmark: str) -> dict[str, Any]:
+    """A `bench <benchmark> --json` result, read for a side-by-side script's `--jax-json`; exits
+    naming the file when it is missing or holds another benchmark."""
+    if not Path(path).is_file():
+        raise SystemExit(
+            f"--jax-json {path}: no such file (write it with `bench {benchmark} --json`)"
+        )
+    result = json.loads(Path(path).read_text())
+    if result.get("benchmark") != benchmark:
+        raise SystemExit(f"--jax-json {path}: not a `bench {benchmark}` result")
+    return result
 
 
 def _print_table(rows: list[tuple[str, str]]) -> None:
