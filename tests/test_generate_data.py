@@ -12,7 +12,7 @@ from conftest import TINY_DATA_ARGS as ARGS
 from experiments import generate_data
 from vla3d_jax.data import generate as gen
 from vla3d_jax.data import shards
-from vla3d_jax.data.pipeline import Loader, LoaderConfig, dataset_info
+from vla3d_jax.data.pipeline import Loader, LoaderConfig, dataset_info, family_rows
 from vla3d_jax.sharding import MeshConfig, make_mesh
 from vla3d_jax.tokenizer import Tokenizer
 from vla3d_jax.tokens import parse_box
@@ -101,3 +101,44 @@ def test_loader_batches_sharded_and_resumable(first):
         np.testing.assert_array_equal(nxt[k], again[k])
     only = Loader([out], "train", LoaderConfig(batch_size=4, families=("localization",)), tok)
     assert (np.asarray(next(only)["mode"]) == 1).all()
+
+
+def test_family_index_picks_the_records_a_family_scan_finds(first, tmp_path):
+    out, info = first
+    tok = Tokenizer.load(out / "tokenizer")
+    for split, files in info["shards"].items():
+        metas = [
+            shards.decode_sample(rec)["meta"]["family"]
+            for name in files
+            for rec in shards.read_records(out / name)
+        ]
+        for families in [("localization",), ("image_goal", "pcd_goal"), tuple(gen.FAMILIES)]:
+            want = [i for i, f in enumerate(metas) if f in families]
+            if want:
+                np.testing.assert_array_equal(family_rows(out, info, split, families), want)
+            else:
+                with pytest.raises(ValueError, match="no records of families"):
+                    family_rows(out, info, split, families)
+    # A dataset written before shards carried the index still loads, through the meta filter.
+    old = tmp_path / "old"
+    old.mkdir()
+    for name in [n for files in info["shards"].values() for n in files]:
+        (old / name).symlink_to(out / name)
+    legacy = {k: v for k, v in info.items() if k != "family_index"}
+    (old / shards.INFO).write_text(json.dumps(legacy))
+    only = Loader([old], "train", LoaderConfig(batch_size=4, families=("localization",)), tok)
+    assert (np.asarray(next(only)["mode"]) == 1).all()
+    assert family_rows(old, legacy, "train", ("localization",)) is None
+
+
+def test_family_index_errors_name_the_file_and_the_families(tmp_path):
+    info = {
+        "shards": {"train": ["train-00000.array_record"]},
+        "families": {"localization": 2},
+        "family_index": {"train": [{"names": ["localization"], "rows": [0, 0]}]},
+    }
+    with pytest.raises(ValueError, match=r"no records of families \['pcd_goal'\]"):
+        family_rows(tmp_path, info, "train", ("pcd_goal",))
+    info["family_index"]["train"] = []
+    with pytest.raises(shards.ShardError, match="dataset_info.json family_index"):
+        family_rows(tmp_path, info, "train", ("localization",))

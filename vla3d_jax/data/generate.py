@@ -117,6 +117,7 @@ def _batch(
     indices = np.arange(*_span(cfg, b))
     episodes, counts = recorder.record(cfg.seed, indices, pad_to=cfg.episodes_per_shard)
     records: dict[str, list[bytes]] = {s: [] for s in SPLITS}
+    record_families: dict[str, list[str]] = {s: [] for s in SPLITS}
     tasks: dict[str, int] = {}
     families: dict[str, int] = {}
     kept: dict[str, list[Episode]] = {s: [] for s in SPLITS}
@@ -126,13 +127,16 @@ def _batch(
         ann = annotate(ep, cfg.annotate, seed=(cfg.seed * 1_000_003 + index) % (1 << 31))
         for sample in annotator.samples(ep, ann, cfg.seed):
             records[split].append(shards.encode_sample(ep, ann, sample, split))
+            record_families[split].append(sample.family)
             families[sample.family] = families.get(sample.family, 0) + 1
         tasks[ep.task] = tasks.get(ep.task, 0) + 1
         kept[split].append(ep)
     files = {}
     for split in SPLITS:
         if records[split]:
-            files[split] = shards.write_shard(out / f"{split}-{b:05d}.array_record", records[split])
+            files[split] = shards.write_shard(
+                out / f"{split}-{b:05d}.array_record", records[split], record_families[split]
+            )
     train = kept["train"]
     return {
         "batch": b,
@@ -160,6 +164,14 @@ def _finish(cfg: GenerateConfig, recorder: Recorder, out: Path, manifest: dict) 
     """Write dataset_info.json (and the tokenizer trained on the training text)."""
     entries = sorted(manifest["shards"], key=lambda x: x["batch"])
     files = {s: [e["files"][s]["file"] for e in entries if s in e["files"]] for s in SPLITS}
+    # Each shard's record families, in the order of `files`; absent when any shard was written
+    # before shards carried them (a resumed old run): loaders then read every record's meta.
+    parts = [e["files"][s] for s in SPLITS for e in entries if s in e["files"]]
+    family_index = (
+        {s: [e["files"][s]["family_index"] for e in entries if s in e["files"]] for s in SPLITS}
+        if all("family_index" in p for p in parts)
+        else None
+    )
 
     def total(key: str) -> dict[str, int]:
         out_: dict[str, int] = {}
@@ -180,6 +192,7 @@ def _finish(cfg: GenerateConfig, recorder: Recorder, out: Path, manifest: dict) 
         "config": _content_config(cfg) | {"episodes": cfg.episodes},
         "source": f"sim/{'playtable' if cfg.record.suite == 'calvin' else 'rlbench'}",
         "shards": files,
+        **({"family_index": family_index} if family_index else {}),
         "num_records": {
             s: sum(e["files"][s]["records"] for e in entries if s in e["files"]) for s in SPLITS
         },

@@ -153,6 +153,46 @@ class _Decode(grain.transforms.Map):
         return out
 
 
+class _Rows:
+    """The records `rows` of a random-access source, in that order."""
+
+    def __init__(self, source, rows: np.ndarray):
+        self.source, self.rows = source, rows
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def __getitem__(self, i: int):
+        return self.source[int(self.rows[i])]
+
+
+def family_rows(
+    directory: str | Path, info: dict[str, Any], split: str, families: Sequence[str]
+) -> np.ndarray | None:
+    """Indices (over the split's shards, in order) of the records of `families`, from the
+    dataset's `family_index`; None for a dataset written without one."""
+    index = info.get("family_index")
+    if index is None:
+        return None
+    where = f"{Path(directory) / shards.INFO} family_index[{split!r}]"
+    files, parts = info["shards"].get(split, []), index.get(split)
+    if parts is None or len(parts) != len(files):
+        raise shards.ShardError(f"{where}: expected one entry per shard of {files}")
+    rows, offset = [], 0
+    for part in parts:
+        local = np.asarray(part["rows"], np.int64)
+        wanted = [i for i, name in enumerate(part["names"]) if name in families]
+        rows.append(offset + np.flatnonzero(np.isin(local, wanted)))
+        offset += len(local)
+    rows = np.concatenate(rows) if rows else np.zeros(0, np.int64)
+    if not len(rows):
+        raise ValueError(
+            f"{directory}: the {split!r} split holds no records of families {list(families)}; "
+            f"it has {sorted(info.get('families', {}))}"
+        )
+    return rows
+
+
 class _FamilyFilter(grain.transforms.Filter):
     def __init__(self, families: tuple[str, ...]):
         self.families = families
@@ -182,9 +222,18 @@ def make_dataset(
                 f"{d}: views {f['views']} at {f['image_size']} differ from {directories[0]}'s "
                 f"{first['views']} at {first['image_size']}; datasets mixed in one batch must match"
             )
-    parts = []
-    for d in directories:
+    parts, unindexed = [], False
+    for d, info in zip(directories, infos, strict=True):
         source = grain.sources.ArrayRecordDataSource([str(p) for p in shards.shard_paths(d, split)])
+        rows = family_rows(d, info, split, cfg.families) if cfg.families else None
+        if rows is not None:
+            if len(source) != sum(len(p["rows"]) for p in info["family_index"][split]):
+                raise shards.ShardError(
+                    f"{Path(d) / shards.INFO}: family_index covers a different number of "
+                    f"{split!r} records than its shards hold ({len(source)})"
+                )
+            source = _Rows(source, rows)
+        unindexed |= bool(cfg.families) and rows is None
         parts.append(grain.MapDataset.source(source))
     sizes = [len(p) for p in parts]
     if cfg.weights and len(cfg.weights) != len(parts):
@@ -195,7 +244,7 @@ def make_dataset(
     ds = parts[0] if len(parts) == 1 else grain.MapDataset.mix(parts, weights)
     ds = ds.shuffle(seed=cfg.seed).repeat(cfg.num_epochs)
     ds = ds[jax.process_index() :: jax.process_count()]
-    if cfg.families:
+    if unindexed:  # a dataset without family_index: read each record's meta to pick
         ds = ds.filter(_FamilyFilter(cfg.families))
     ds = ds.map(_Decode(cfg, tokenizer, infos[0]))
     per_process = cfg.batch_size // jax.process_count()

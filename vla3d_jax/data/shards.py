@@ -179,8 +179,12 @@ def sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def write_shard(path: Path, records: list[bytes]) -> dict[str, Any]:
-    """Write records to `path` through a temporary name; return its manifest entry."""
+def write_shard(path: Path, records: list[bytes], families: list[str]) -> dict[str, Any]:
+    """Write records to `path` through a temporary name; return its manifest entry, which
+    holds the family of every record (`family_index`) so that a loader can pick families
+    without reading the records it does not want."""
+    if len(families) != len(records):
+        raise ValueError(f"{path}: {len(records)} records but {len(families)} families")
     tmp = path.with_name(path.name + ".tmp")
     writer = ArrayRecordWriter(str(tmp), "group_size:1")
     try:
@@ -189,7 +193,14 @@ def write_shard(path: Path, records: list[bytes]) -> dict[str, Any]:
     finally:
         writer.close()
     os.replace(tmp, path)
-    return {"file": path.name, "records": len(records), "sha256": sha256(path)}
+    names = sorted(set(families))
+    index = {"names": names, "rows": [names.index(f) for f in families]}
+    return {
+        "file": path.name,
+        "records": len(records),
+        "sha256": sha256(path),
+        "family_index": index,
+    }
 
 
 def read_records(path: str | os.PathLike) -> Iterator[bytes]:
