@@ -85,8 +85,9 @@ def hf_config(transformers: Any, t5: Any) -> Any:
 
 
 def run(cfg: TorchT5Bench) -> dict[str, Any]:
-    torch, transformers = _import_torch()
     sizes = cfg.train_bench()
+    ours = _jax_result(cfg.jax_json, sizes) if cfg.jax_json else None  # checked before timing
+    torch, transformers = _import_torch()
     vcfg = sizes.model_config()
     t5 = vcfg.t5
     device = cfg.device
@@ -177,14 +178,14 @@ def run(cfg: TorchT5Bench) -> dict[str, Any]:
         "peak_memory_bytes": torch.cuda.max_memory_allocated() if device == "cuda" else None,
         "final_loss": loss,
     }
-    if cfg.jax_json:
-        result["vs_jax"] = _compare(cfg.jax_json, result, sizes)
+    if ours is not None:
+        result["vs_jax"] = _compare(cfg.jax_json, ours, result)
     _print(result)
     return result
 
 
-def _compare(path: str, result: dict, sizes: bench_model.TrainBench) -> dict[str, Any]:
-    """Step-time ratio against our `bench train` JSON; refuses results of other sizes."""
+def _jax_result(path: str, sizes: bench_model.TrainBench) -> dict[str, Any]:
+    """Our `bench train` JSON at `path`; refuses results of other sizes."""
     ours = bench_model.load_result(path, "train")
     theirs = ours["config"]
     for name in ("preset", "batch_size", "prompt_len", "answer_len"):
@@ -193,6 +194,12 @@ def _compare(path: str, result: dict, sizes: bench_model.TrainBench) -> dict[str
                 f"--jax-json {path}: {name}={theirs.get(name)!r} there, {getattr(sizes, name)!r} "
                 "here; run both with the same sizes"
             )
+    return ours
+
+
+def _compare(path: str, ours: dict, result: dict) -> dict[str, Any]:
+    """Step-time ratio against our `bench train` result `ours` (read from `path`)."""
+    theirs = ours["config"]
     jax_s = ours["step_s"]["mean_s"]
     return {
         "jax_json": path,

@@ -170,3 +170,19 @@ def test_torch_script_exits_cleanly_without_torch(monkeypatch, tmp_path):
         torch_t5_bench.main(["--preset", "debug", "--json", str(out)])
     assert "not installed" in str(exit_info.value.code)
     assert not out.exists()
+
+
+def test_torch_script_checks_the_jax_result_before_timing(tmp_path):
+    from experiments import torch_t5_bench
+
+    path = tmp_path / "jax.json"
+    with pytest.raises(SystemExit, match="no such file"):
+        torch_t5_bench.main(["--preset", "debug", "--jax-json", str(path)])
+    path.write_text(json.dumps({"benchmark": "infer"}))
+    with pytest.raises(SystemExit, match="not a `bench train` result"):
+        torch_t5_bench.main(["--preset", "debug", "--jax-json", str(path)])
+    sizes = torch_t5_bench.TorchT5Bench(preset="debug").train_bench()
+    config = {k: getattr(sizes, k) for k in ("preset", "batch_size", "prompt_len", "answer_len")}
+    path.write_text(json.dumps({"benchmark": "train", "config": config | {"batch_size": 999}}))
+    with pytest.raises(SystemExit, match="batch_size=999 there"):
+        torch_t5_bench.main(["--preset", "debug", "--jax-json", str(path)])
