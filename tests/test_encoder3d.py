@@ -23,6 +23,7 @@ CFG = enc.Encoder3DConfig(
     cnn_widths=(8, 12), cnn_strides=(2, 2), lift_stride=2,
 )  # fmt: skip
 CFG_2D = dataclasses.replace(CFG, mode="2d")
+CFG_VOXEL = dataclasses.replace(CFG, sampler="voxel", voxel_size=0.01)
 
 
 def _forward(graphdef, state, inputs, rng=None):
@@ -84,6 +85,10 @@ def test_config_errors():
         enc.Encoder3DConfig(cnn_widths=(8, 16), cnn_strides=(2,))
     with pytest.raises(ValueError, match="exceeds the 384 pixels lifted"):
         dataclasses.replace(CFG, num_points=385)
+    with pytest.raises(ValueError, match="sampler must be one of"):
+        dataclasses.replace(CFG, sampler="random")
+    with pytest.raises(ValueError, match="voxel_size must be > 0"):
+        dataclasses.replace(CFG_VOXEL, voxel_size=0.0)
 
 
 def test_fake_inputs_follow_the_spec():
@@ -108,11 +113,12 @@ def test_bad_inputs_are_named(views):
 # ---------------------------------------------------------------------------------- lifting
 
 
-def test_lifted_points_lie_on_the_true_surface(views):
+@pytest.mark.parametrize("cfg", [CFG, CFG_VOXEL], ids=["fps", "voxel"])
+def test_lifted_points_lie_on_the_true_surface(views, cfg):
     scene, inputs = views
-    out = forward(*split(CFG), inputs)
+    out = forward(*split(cfg), inputs)
     points, valid = np.asarray(out.points[0]), np.asarray(out.valid[0])
-    assert valid.all() and int(out.count[0]) == CFG.num_points  # the plane fills every pixel
+    assert valid.all() and int(out.count[0]) == cfg.num_points  # the plane fills every pixel
     assert surface_distance(points, scene).max() < 1e-4
     assert np.sum(points[:, 2] > 0.02) >= 3  # the boxes are sampled, not just the floor
     # Each point is exactly the full-resolution lift of one pixel of the stride-2 grid.
@@ -127,14 +133,15 @@ def test_lifted_points_lie_on_the_true_surface(views):
     assert set(view.tolist()) == {0, 1}
 
 
-def test_fewer_valid_pixels_than_points_gives_no_fake_points(views):
+@pytest.mark.parametrize("cfg", [CFG, CFG_VOXEL], ids=["fps", "voxel"])
+def test_fewer_valid_pixels_than_points_gives_no_fake_points(views, cfg):
     _, inputs = views
     depth = np.full((2, 2, H, W), np.inf, np.float32)
     keep = [(0, 1, 3), (0, 9, 21), (0, 15, 5), (1, 7, 7), (1, 21, 29)]  # on the stride-2 grid
     for v, r, c in keep:
         depth[0, v, r, c] = np.asarray(inputs["depth"])[0, v, r, c]
     depth[1, :, :, :] = 0.0  # scene 1 has no return at all
-    out = forward(*split(CFG), {**inputs, "depth": jnp.asarray(depth)})
+    out = forward(*split(cfg), {**inputs, "depth": jnp.asarray(depth)})
     assert out.count.tolist() == [len(keep), 0]
     assert out.valid[0].sum() == len(keep) and not out.valid[1].any()
     K, c2w = np.asarray(inputs["intrinsics"][0]), np.asarray(inputs["cam2world"][0])
@@ -167,6 +174,10 @@ def test_random_start_changes_the_sample_not_the_surface(views):
     b = forward(graphdef, state, inputs, jax.random.key(2))
     assert not np.allclose(a.points, b.points)
     assert surface_distance(np.asarray(a.points[0]), scene).max() < 1e-4
+    graphdef, state = split(CFG_VOXEL)  # the voxel sampler is deterministic
+    a = forward(graphdef, state, inputs, jax.random.key(1))
+    b = forward(graphdef, state, inputs, jax.random.key(2))
+    np.testing.assert_array_equal(a.points, b.points)
 
 
 # ------------------------------------------------------------------------- position encoding
@@ -246,7 +257,7 @@ def test_external_backbone():
 # ------------------------------------------------------------------------------ portability
 
 
-@pytest.mark.parametrize("cfg", [CFG, CFG_2D], ids=["3d", "2d"])
+@pytest.mark.parametrize("cfg", [CFG, CFG_2D, CFG_VOXEL], ids=["3d", "2d", "3d-voxel"])
 def test_encoder_and_qformer_forward_lowers(cfg):
     qcfg = QFormerConfig(
         num_queries=4, width=16, depth=2, num_heads=2, mlp_dim=32,

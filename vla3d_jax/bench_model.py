@@ -75,6 +75,7 @@ class ModelBench:
     views: int | None = None  # camera views per scene
     height: int | None = None  # image rows per view
     width: int | None = None  # image columns per view
+    sampler: str | None = None  # the 3D encoder's point sampler, "fps" or "voxel"; None: preset's
     warmup: int = 3  # untimed calls after the compile
     seed: int = 0
     json: str | None = None  # write the results here
@@ -104,9 +105,13 @@ class ModelBench:
         cfg = self.resolved()
         make = getattr(VLAConfig, cfg.preset)
         vocab = {} if cfg.vocab_size is None else {"vocab_size": cfg.vocab_size}
-        return make(
+        vcfg = make(
             num_views=cfg.views, height=cfg.height, width=cfg.width, dtype=cfg.dtype, **vocab
         )
+        if cfg.sampler is None:
+            return vcfg
+        encoder = dataclasses.replace(vcfg.encoder, sampler=cfg.sampler)
+        return dataclasses.replace(vcfg, encoder=encoder)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -23,11 +23,12 @@ import numpy as np
 from flax import nnx
 
 from vla3d_jax import geometry, synthetic
-from vla3d_jax.point_sampling import farthest_point_sampling, gather_points
+from vla3d_jax.point_sampling import farthest_point_sampling, gather_points, voxel_downsample
 from vla3d_jax.tokens import BoxBounds, quantize
 
 Backbone = Callable[[jax.Array], jax.Array]  # images [N, H, W, 3] in [-1, 1] -> [N, h, w, C]
 _MODES = ("3d", "2d")
+SAMPLERS = ("fps", "voxel")
 _BACKBONES = ("cnn", "external")
 
 
@@ -68,11 +69,22 @@ class Encoder3DConfig:
     min_depth: float = 0.0  # a pixel is lifted only when min_depth < depth < max_depth
     max_depth: float = math.inf
     crop_to_bounds: bool = False  # also drop lifted points outside `bounds`
+    # How the lifted points are cut to num_points: "fps" (farthest-point sampling, a loop of
+    # num_points sequential picks) or "voxel" (one point per occupied voxel of edge voxel_size
+    # metres, by a sort: no sequential loop, so far faster on every backend; deterministic).
+    sampler: str = "fps"
+    voxel_size: float = 0.02
     dtype: str = "float32"  # compute dtype; parameters and geometry stay float32
 
     def __post_init__(self):
         if self.mode not in _MODES:
             raise ValueError(f"Encoder3DConfig.mode must be one of {_MODES}, got {self.mode!r}")
+        if self.sampler not in SAMPLERS:
+            raise ValueError(
+                f"Encoder3DConfig.sampler must be one of {SAMPLERS}, got {self.sampler!r}"
+            )
+        if not self.voxel_size > 0:
+            raise ValueError(f"Encoder3DConfig.voxel_size must be > 0, got {self.voxel_size}")
         if self.backbone not in _BACKBONES:
             raise ValueError(
                 f"Encoder3DConfig.backbone must be one of {_BACKBONES}, got {self.backbone!r}"
@@ -313,7 +325,7 @@ class Encoder3D(nnx.Module):
         intrinsics: [B, V, 3, 3]; cam2world: [B, V, 4, 4]. "2d" mode reads rgb only.
 
         `rng` randomises the first farthest-point pick per scene (training); None starts at the
-        first valid point (deterministic).
+        first valid point (deterministic). The voxel sampler takes no randomness.
         """
         cfg = self.cfg
         if cfg.mode == "2d":
@@ -358,7 +370,10 @@ class Encoder3D(nnx.Module):
             lo, hi = np.asarray(cfg.bounds.lo), np.asarray(cfg.bounds.hi)
             valid = valid & jnp.all((cloud.points >= lo) & (cloud.points <= hi), axis=-1)
 
-        picks = farthest_point_sampling(cloud.points, valid, cfg.num_points, rng)
+        if cfg.sampler == "fps":
+            picks = farthest_point_sampling(cloud.points, valid, cfg.num_points, rng)
+        else:
+            picks = voxel_downsample(cloud.points, valid, cfg.voxel_size, cfg.num_points)
         points = gather_points(cloud.points, picks.indices)  # [B, N, 3]
         feats = gather_points(feats, picks.indices)
         coords = voxel_coordinates(points, cfg.bounds, cfg.num_voxel_bins)
