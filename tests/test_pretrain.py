@@ -35,6 +35,19 @@ def test_checkpoint_describes_itself(run):
     assert vcfg.t5.vocab_size >= tokenizer.vocab_size
     assert assets["dataset_statistics"][0]["actions"]["count"] > 0
     assert "action_bounds" in assets and params
+    assert vcfg.encoder.sampler == assets["config"]["sampler"] == "fps"
+
+
+def test_run_config_keeps_the_point_sampler(run):
+    from vla3d_jax.train.pretrain import PretrainConfig, run_config
+
+    workdir, _, _ = run
+    stored = model_from_checkpoint(workdir)[3]["config"]
+    assert run_config({**stored, "sampler": "voxel"}).sampler == "voxel"
+    older = {k: v for k, v in stored.items() if k != "sampler"}  # saved before the field
+    assert run_config(older).sampler == "fps"
+    with pytest.raises(ValueError, match="PretrainConfig.sampler must be one of"):
+        dataclasses.replace(PretrainConfig(), sampler="random")
 
 
 def test_refuses_existing_workdir(run):

@@ -304,11 +304,7 @@ def model_from_checkpoint(workdir: str | Path, step: int | None = None) -> Align
         raise ValueError(f"{workdir}: not an alignment checkpoint (its assets lack llm / rgbd)")
     cfg = _from_dict(AlignConfig, assets["config"])
     tokenizer = Tokenizer.from_bytes(ckpt_lib.decode_bytes(assets["tokenizer"]))
-    llm_run = assets["llm"]["config"]
-    pcfg = pretrain.PretrainConfig(
-        data=tuple(llm_run["data"]), model=llm_run["model"], mode=llm_run["mode"],
-        dtype=llm_run["dtype"], loader=LoaderConfig(max_scenes=llm_run["loader"]["max_scenes"]),
-    )  # fmt: skip
+    pcfg = pretrain.run_config(assets["llm"]["config"])
     vcfg = pretrain.model_config(pcfg, tokenizer, {"features": assets["llm"]["dataset_features"]})
     rgbd_cfg = goal_config("rgbd_workdir", assets["rgbd"], "rgbd", cfg.rgbd_workdir)
     point_cfg = goal_config("point_workdir", assets["point"], "point", cfg.point_workdir)

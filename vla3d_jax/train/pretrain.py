@@ -20,6 +20,7 @@ from vla3d_jax import sharding
 from vla3d_jax.data.pipeline import Loader, LoaderConfig, dataset_info
 from vla3d_jax.models import freeze
 from vla3d_jax.models import vla as vla_lib
+from vla3d_jax.models.encoder3d import SAMPLERS
 from vla3d_jax.sharding import MeshConfig
 from vla3d_jax.tokenizer import Tokenizer
 from vla3d_jax.train import checkpoint as ckpt_lib
@@ -37,6 +38,7 @@ class PretrainConfig:
     workdir: str = "runs/pretrain"  # checkpoints, metrics.jsonl, tensorboard/
     model: str = "small"  # VLAConfig preset: "debug" or "small"
     mode: str = "3d"  # "3d", or "2d" for the paper's 2D baseline (no depth, no 3D positions)
+    sampler: str = "fps"  # the 3D encoder's point sampler: "fps" or "voxel" (Encoder3DConfig)
     freeze: str = "all"  # trainable parameters: "all" or "paper" (T5 frozen but its embeddings)
     dtype: str = "auto"  # compute dtype: "auto" = bfloat16 on accelerators, float32 on CPU
     loader: LoaderConfig = LoaderConfig(batch_size=32, goal_fields=False)
@@ -52,6 +54,10 @@ class PretrainConfig:
     def __post_init__(self):
         if self.model not in PRESETS:
             raise ValueError(f"PretrainConfig.model must be one of {PRESETS}, got {self.model!r}")
+        if self.sampler not in SAMPLERS:
+            raise ValueError(
+                f"PretrainConfig.sampler must be one of {SAMPLERS}, got {self.sampler!r}"
+            )
         if self.freeze not in ("all", "paper"):
             raise ValueError(f"PretrainConfig.freeze must be 'all' or 'paper', got {self.freeze!r}")
         if not self.data:
@@ -78,6 +84,7 @@ def model_config(cfg: PretrainConfig, tokenizer: Tokenizer, info: dict[str, Any]
         dtype=compute_dtype(cfg.dtype),
         max_scenes=cfg.loader.max_scenes,
     )
+    base = dataclasses.replace(base, encoder=dataclasses.replace(base.encoder, sampler=cfg.sampler))
     # No padded rows: free decoding could emit ids the tokenizer cannot decode.
     return base.with_tokenizer(tokenizer)
 
@@ -151,6 +158,19 @@ def _paper_mask(params):
     return freeze.trainable_mask(params, "paper")
 
 
+def run_config(run: dict[str, Any]) -> PretrainConfig:
+    """The parts of a pretraining run's stored config (checkpoint assets) that shape its model.
+    Runs saved before the point sampler was a choice used farthest-point sampling."""
+    return PretrainConfig(
+        data=tuple(run["data"]),
+        model=run["model"],
+        mode=run["mode"],
+        sampler=run.get("sampler", "fps"),
+        dtype=run["dtype"],
+        loader=LoaderConfig(max_scenes=run["loader"]["max_scenes"]),
+    )
+
+
 def model_from_checkpoint(workdir: str | Path, step: int | None = None):
     """(VLAConfig, tokenizer, params as host arrays, assets) of a pretraining checkpoint.
 
@@ -161,14 +181,8 @@ def model_from_checkpoint(workdir: str | Path, step: int | None = None):
     if "tokenizer" not in assets or "config" not in assets:
         raise ValueError(f"{workdir}: not a pretraining checkpoint (assets lack config/tokenizer)")
     tokenizer = Tokenizer.from_bytes(ckpt_lib.decode_bytes(assets["tokenizer"]))
-    run = assets["config"]
-    cfg = PretrainConfig(
-        data=tuple(run["data"]),
-        model=run["model"],
-        mode=run["mode"],
-        dtype=run["dtype"],
-        loader=LoaderConfig(max_scenes=run["loader"]["max_scenes"]),
+    vcfg = model_config(
+        run_config(assets["config"]), tokenizer, {"features": assets["dataset_features"]}
     )
-    vcfg = model_config(cfg, tokenizer, {"features": assets["dataset_features"]})
     params = ckpt_lib.restore_params_only(directory, step)
     return vcfg, tokenizer, params, assets
