@@ -194,8 +194,13 @@ def test_record_round_trip(tmp_path, episode, annotation):
     samples = Annotator().samples(episode, annotation, seed=0)
     goal = next(s for s in samples if s.family == "pcd_goal")
     records = [shards.encode_sample(episode, annotation, s, "train") for s in (samples[0], goal)]
-    entry = shards.write_shard(tmp_path / "train-00000.array_record", records)
+    families = [samples[0].family, goal.family]
+    entry = shards.write_shard(tmp_path / "train-00000.array_record", records, families)
     assert entry["records"] == 2 and not list(tmp_path.glob("*.tmp"))
+    index = entry["family_index"]
+    assert [index["names"][i] for i in index["rows"]] == families
+    with pytest.raises(ValueError, match="2 records but 1 families"):
+        shards.write_shard(tmp_path / "train-00001.array_record", records, families[:1])
     back = [shards.decode_sample(r) for r in shards.read_records(tmp_path / entry["file"])]
     first, second = back
     assert first["meta"]["prompt"] == samples[0].prompt and first["goal"] is None
