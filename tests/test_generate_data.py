@@ -115,10 +115,11 @@ def test_family_index_picks_the_records_a_family_scan_finds(first, tmp_path):
         for families in [("localization",), ("image_goal", "pcd_goal"), tuple(gen.FAMILIES)]:
             want = [i for i, f in enumerate(metas) if f in families]
             if want:
-                np.testing.assert_array_equal(family_rows(out, info, split, families), want)
+                rows = family_rows(out, info, split, families, len(metas))
+                np.testing.assert_array_equal(rows, want)
             else:
                 with pytest.raises(ValueError, match="no records of families"):
-                    family_rows(out, info, split, families)
+                    family_rows(out, info, split, families, len(metas))
     # A dataset written before shards carried the index still loads, through the meta filter.
     old = tmp_path / "old"
     old.mkdir()
@@ -128,7 +129,9 @@ def test_family_index_picks_the_records_a_family_scan_finds(first, tmp_path):
     (old / shards.INFO).write_text(json.dumps(legacy))
     only = Loader([old], "train", LoaderConfig(batch_size=4, families=("localization",)), tok)
     assert (np.asarray(next(only)["mode"]) == 1).all()
-    assert family_rows(old, legacy, "train", ("localization",)) is None
+    assert (
+        family_rows(old, legacy, "train", ("localization",), legacy["num_records"]["train"]) is None
+    )
 
 
 def test_family_index_errors_name_the_file_and_the_families(tmp_path):
@@ -138,7 +141,9 @@ def test_family_index_errors_name_the_file_and_the_families(tmp_path):
         "family_index": {"train": [{"names": ["localization"], "rows": [0, 0]}]},
     }
     with pytest.raises(ValueError, match=r"no records of families \['pcd_goal'\]"):
-        family_rows(tmp_path, info, "train", ("pcd_goal",))
+        family_rows(tmp_path, info, "train", ("pcd_goal",), 2)
+    with pytest.raises(shards.ShardError, match="covers 2 records, but the shards hold 3"):
+        family_rows(tmp_path, info, "train", ("localization",), 3)
     info["family_index"]["train"] = []
     with pytest.raises(shards.ShardError, match="dataset_info.json family_index"):
-        family_rows(tmp_path, info, "train", ("localization",))
+        family_rows(tmp_path, info, "train", ("localization",), 2)

@@ -108,10 +108,7 @@ class ModelBench:
         vcfg = make(
             num_views=cfg.views, height=cfg.height, width=cfg.width, dtype=cfg.dtype, **vocab
         )
-        if cfg.sampler is None:
-            return vcfg
-        encoder = dataclasses.replace(vcfg.encoder, sampler=cfg.sampler)
-        return dataclasses.replace(vcfg, encoder=encoder)
+        return vcfg if cfg.sampler is None else vcfg.with_sampler(cfg.sampler)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -166,12 +166,11 @@ def _finish(cfg: GenerateConfig, recorder: Recorder, out: Path, manifest: dict) 
     files = {s: [e["files"][s]["file"] for e in entries if s in e["files"]] for s in SPLITS}
     # Each shard's record families, in the order of `files`; absent when any shard was written
     # before shards carried them (a resumed old run): loaders then read every record's meta.
-    parts = [e["files"][s] for s in SPLITS for e in entries if s in e["files"]]
-    family_index = (
-        {s: [e["files"][s]["family_index"] for e in entries if s in e["files"]] for s in SPLITS}
-        if all("family_index" in p for p in parts)
-        else None
-    )
+    family_index = {
+        s: [e["files"][s].get("family_index") for e in entries if s in e["files"]] for s in SPLITS
+    }
+    if any(part is None for parts in family_index.values() for part in parts):
+        family_index = None
 
     def total(key: str) -> dict[str, int]:
         out_: dict[str, int] = {}

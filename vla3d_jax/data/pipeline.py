@@ -167,10 +167,10 @@ class _Rows:
 
 
 def family_rows(
-    directory: str | Path, info: dict[str, Any], split: str, families: Sequence[str]
+    directory: str | Path, info: dict[str, Any], split: str, families: Sequence[str], total: int
 ) -> np.ndarray | None:
-    """Indices (over the split's shards, in order) of the records of `families`, from the
-    dataset's `family_index`; None for a dataset written without one."""
+    """Indices (over the split's shards, in order, `total` records) of the records of
+    `families`, from the dataset's `family_index`; None for a dataset written without one."""
     index = info.get("family_index")
     if index is None:
         return None
@@ -184,6 +184,8 @@ def family_rows(
         wanted = [i for i, name in enumerate(part["names"]) if name in families]
         rows.append(offset + np.flatnonzero(np.isin(local, wanted)))
         offset += len(local)
+    if offset != total:
+        raise shards.ShardError(f"{where}: covers {offset} records, but the shards hold {total}")
     rows = np.concatenate(rows) if rows else np.zeros(0, np.int64)
     if not len(rows):
         raise ValueError(
@@ -225,15 +227,12 @@ def make_dataset(
     parts, unindexed = [], False
     for d, info in zip(directories, infos, strict=True):
         source = grain.sources.ArrayRecordDataSource([str(p) for p in shards.shard_paths(d, split)])
-        rows = family_rows(d, info, split, cfg.families) if cfg.families else None
-        if rows is not None:
-            if len(source) != sum(len(p["rows"]) for p in info["family_index"][split]):
-                raise shards.ShardError(
-                    f"{Path(d) / shards.INFO}: family_index covers a different number of "
-                    f"{split!r} records than its shards hold ({len(source)})"
-                )
-            source = _Rows(source, rows)
-        unindexed |= bool(cfg.families) and rows is None
+        if cfg.families:
+            rows = family_rows(d, info, split, cfg.families, len(source))
+            if rows is None:
+                unindexed = True
+            else:
+                source = _Rows(source, rows)
         parts.append(grain.MapDataset.source(source))
     sizes = [len(p) for p in parts]
     if cfg.weights and len(cfg.weights) != len(parts):

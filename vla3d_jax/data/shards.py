@@ -194,7 +194,8 @@ def write_shard(path: Path, records: list[bytes], families: list[str]) -> dict[s
         writer.close()
     os.replace(tmp, path)
     names = sorted(set(families))
-    index = {"names": names, "rows": [names.index(f) for f in families]}
+    number = {name: i for i, name in enumerate(names)}
+    index = {"names": names, "rows": [number[f] for f in families]}
     return {
         "file": path.name,
         "records": len(records),

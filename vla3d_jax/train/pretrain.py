@@ -84,9 +84,8 @@ def model_config(cfg: PretrainConfig, tokenizer: Tokenizer, info: dict[str, Any]
         dtype=compute_dtype(cfg.dtype),
         max_scenes=cfg.loader.max_scenes,
     )
-    base = dataclasses.replace(base, encoder=dataclasses.replace(base.encoder, sampler=cfg.sampler))
     # No padded rows: free decoding could emit ids the tokenizer cannot decode.
-    return base.with_tokenizer(tokenizer)
+    return base.with_sampler(cfg.sampler).with_tokenizer(tokenizer)
 
 
 def load_dataset_tokenizer(directory: str | Path) -> Tokenizer:
