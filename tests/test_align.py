@@ -17,7 +17,7 @@ from vla3d_jax import tokens as tk
 from vla3d_jax.data.pipeline import Loader, LoaderConfig
 from vla3d_jax.models import freeze
 from vla3d_jax.testing import assert_lowers
-from vla3d_jax.train import align, align_model
+from vla3d_jax.train import align, align_model, weights
 from vla3d_jax.train import checkpoint as ckpt_lib
 from vla3d_jax.train import step as step_lib
 from vla3d_jax.train.pretrain import load_dataset_tokenizer
@@ -35,7 +35,7 @@ def _cfg(root, **kw) -> align.AlignConfig:
 
 
 def _flat(directory) -> dict[tuple[str, ...], np.ndarray]:
-    return align_model.flatten_pure(ckpt_lib.restore_params_only(directory / "checkpoints"))
+    return weights.flatten(ckpt_lib.restore_params_only(directory / "checkpoints"))
 
 
 def _bits(x: np.ndarray) -> np.ndarray:
@@ -103,7 +103,7 @@ def test_trainable_mask_follows_the_ablation_switches(world_model_runs):
         _, params, _ = nnx.split(nnx.eval_shape(lambda: fn(nnx.Rngs(0))), nnx.Param, ...)
         m = align_model.trainable_mask(params, condition, rank)
         paths = jax.tree_util.tree_leaves_with_path(m)
-        return {align_model.param_names(p) for p, on in paths if on}
+        return {weights.param_names(p) for p, on in paths if on}
 
     on = mask("projector", 2)
     assert ("t5", "shared", "embedding") in on and ("t5", "lm_head", "kernel") in on

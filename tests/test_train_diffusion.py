@@ -21,7 +21,7 @@ from vla3d_jax.models.diffusion.goal import PointGoalModel, RGBDGoalModel
 from vla3d_jax.models.diffusion.vae import AutoencoderKL
 from vla3d_jax.testing import assert_lowers
 from vla3d_jax.train import checkpoint as ckpt_lib
-from vla3d_jax.train import diffusion, diffusion_eval
+from vla3d_jax.train import diffusion, diffusion_eval, weights
 from vla3d_jax.train import step as step_lib
 from vla3d_jax.train.pretrain import load_dataset_tokenizer
 from vla3d_jax.train.state import abstract_state
@@ -60,7 +60,7 @@ def _cfg(data, root, kind: str, **kw) -> diffusion.DiffusionConfig:
 
 
 def _flat(workdir) -> dict:
-    return diffusion._flatten(ckpt_lib.restore_params_only(workdir / "checkpoints"))
+    return weights.flatten(ckpt_lib.restore_params_only(workdir / "checkpoints"))
 
 
 def test_each_kind_trains_checkpoints_and_reports_the_baseline(runs):

@@ -32,7 +32,7 @@ from vla3d_jax.models import vla as vla_lib
 from vla3d_jax.models.projector import ProjectorConfig
 from vla3d_jax.sharding import MeshConfig
 from vla3d_jax.tokenizer import Tokenizer
-from vla3d_jax.train import align_model, pretrain
+from vla3d_jax.train import align_model, pretrain, weights
 from vla3d_jax.train import checkpoint as ckpt_lib
 from vla3d_jax.train.align_model import CONDITIONS, LossWeights
 from vla3d_jax.train.loop import LoopConfig, held_out_eval, train
@@ -310,14 +310,7 @@ def model_from_checkpoint(workdir: str | Path, step: int | None = None) -> Align
     point_cfg = goal_config("point_workdir", assets["point"], "point", cfg.point_workdir)
     model_fn = model_factory(cfg, vcfg, rgbd_cfg, point_cfg)
     graphdef, state, rest = nnx.split(nnx.eval_shape(lambda: model_fn(nnx.Rngs(0))), nnx.Param, ...)
-    flat = align_model.flatten_pure(ckpt_lib.restore_params_only(directory, step))
-
-    def leaf(path, x):
-        key = align_model.param_names(path)
-        if key not in flat:
-            raise ValueError(f"{workdir}: the checkpoint lacks parameter {'/'.join(key)}")
-        return jnp.asarray(flat[key], x.dtype)
-
-    state = jax.tree_util.tree_map_with_path(leaf, state)
+    flat = weights.flatten(ckpt_lib.restore_params_only(directory, step))
+    state = weights.restored(state, flat, str(workdir))
     rest = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), rest)
     return Aligned(nnx.merge(graphdef, state, rest), cfg, tokenizer, assets)

@@ -20,7 +20,6 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 from flax import nnx
 
@@ -29,6 +28,7 @@ from vla3d_jax.models import freeze, lora
 from vla3d_jax.models import vla as vla_lib
 from vla3d_jax.models.projector import IMAGE, MODALITIES, PCD, ProjectorConfig, goal_span
 from vla3d_jax.models.t5 import shift_right
+from vla3d_jax.train import weights
 from vla3d_jax.train.optimizer import Optimizer, OptimizerConfig, make_optimizer
 
 CONDITIONS = ("projector", "text")
@@ -215,10 +215,10 @@ def load_pretrained(
                "point": ("point", point)}  # fmt: skip
     flat = {}
     for part, (_, tree) in sources.items():
-        flat |= flatten_pure({part: tree})
+        flat |= weights.flatten({part: tree})
 
     def leaf(path, x):
-        names = param_names(path)
+        names = weights.param_names(path)
         if names[0] not in sources or names[-1] in ("lora_a", "lora_b"):
             return x
         source = sources[names[0]][0]
@@ -227,31 +227,9 @@ def load_pretrained(
             raise ValueError(
                 f"{where.get(source, source)}: no parameter {'/'.join(key)} (another preset?)"
             )
-        value = np.asarray(flat[key])
-        if value.shape != x.shape:
-            raise ValueError(
-                f"{where.get(source, source)}: parameter {'/'.join(key)} has shape "
-                f"{value.shape}, this model {x.shape} (another preset?)"
-            )
-        value = value.astype(x.dtype)
-        return jax.make_array_from_callback(x.shape, x.sharding, lambda idx: value[idx])
+        return weights.placed_like(flat[key], x, where.get(source, source), key)
 
     return jax.tree_util.tree_map_with_path(leaf, params)
-
-
-def param_names(path: tuple) -> tuple[str, ...]:
-    """A parameter's key path as names from the model root (list indices as strings)."""
-    return tuple(map(str, freeze.path_names(path)))
-
-
-def flatten_pure(tree: Any, prefix: tuple = ()) -> dict[tuple[str, ...], Any]:
-    """A nested pure dict as {path of names: array}."""
-    if isinstance(tree, Mapping):
-        out = {}
-        for k, v in tree.items():
-            out |= flatten_pure(v, prefix + (str(k),))
-        return out
-    return {prefix: tree}
 
 
 def trainable_mask(params: Any, condition: str = "projector", lora_rank: int = 4) -> Any:
@@ -260,7 +238,7 @@ def trainable_mask(params: Any, condition: str = "projector", lora_rank: int = 4
     base = freeze.trainable_mask(params, "embeddings_only_new_tokens")
 
     def extra(path, _):
-        names = param_names(path)
+        names = weights.param_names(path)
         if names[:1] == ("projector",):
             return condition == "projector"
         return bool(lora_rank) and names[-1:] in (("lora_a",), ("lora_b",))

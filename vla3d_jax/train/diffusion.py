@@ -27,7 +27,7 @@ from flax import nnx
 
 from vla3d_jax import sharding
 from vla3d_jax.data.pipeline import Loader, LoaderConfig, dataset_info
-from vla3d_jax.models import freeze, lora
+from vla3d_jax.models import lora
 from vla3d_jax.models.diffusion.goal import (
     GoalDiffusion,
     PointGoalConfig,
@@ -36,7 +36,7 @@ from vla3d_jax.models.diffusion.goal import (
 from vla3d_jax.models.diffusion.vae import AutoencoderKL, VAEConfig
 from vla3d_jax.sharding import MeshConfig
 from vla3d_jax.train import checkpoint as ckpt_lib
-from vla3d_jax.train import diffusion_eval
+from vla3d_jax.train import diffusion_eval, weights
 from vla3d_jax.train.diffusion_presets import (
     config_from_dict,
     point_config,
@@ -203,19 +203,6 @@ class HeldOut:
 # ------------------------------------------------------------------------------ weights
 
 
-def _names(path: tuple) -> tuple[str, ...]:
-    return tuple(map(str, freeze.path_names(path)))
-
-
-def _flatten(tree: Any, prefix: tuple = ()) -> dict[tuple[str, ...], np.ndarray]:
-    if isinstance(tree, dict):
-        out = {}
-        for k, v in tree.items():
-            out |= _flatten(v, prefix + (str(k),))
-        return out
-    return {prefix: np.asarray(tree)}
-
-
 def _is_adapter(names: tuple[str, ...]) -> bool:
     return names[-1:] in (("lora_a",), ("lora_b",))
 
@@ -225,7 +212,7 @@ def trainable_mask(kind: str, lora_rank: int) -> Callable[[Any], Any]:
 
     def mask(params):
         def trains(path, _):
-            names = _names(path)
+            names = weights.param_names(path)
             if lora_rank:
                 return _is_adapter(names)
             return not (kind == "rgbd" and names[:1] == ("vae",))
@@ -239,23 +226,16 @@ def load_into(params: Any, source: dict, where: str, only: tuple[str, ...] = ())
     """`params` (an nnx.State on its shardings) with every leaf under `only` (all if empty)
     replaced by the same-path array of the pure dict `source`; LoRA wrappers' `base` level is
     looked through and adapters keep their init. A missing or misshapen leaf names `where`."""
-    flat = _flatten(source)
+    flat = weights.flatten(source)
 
     def leaf(path, x):
-        names = _names(path)
+        names = weights.param_names(path)
         if _is_adapter(names) or (only and names[: len(only)] != only):
             return x
         key = tuple(n for n in names if n != "base")
         if key not in flat:
             raise ValueError(f"{where}: no parameter {'/'.join(key)} (another preset or kind?)")
-        value = flat[key]
-        if value.shape != x.shape:
-            raise ValueError(
-                f"{where}: parameter {'/'.join(key)} has shape {value.shape}, this model "
-                f"{x.shape} (another preset?)"
-            )
-        value = value.astype(x.dtype)
-        return jax.make_array_from_callback(x.shape, x.sharding, lambda idx: value[idx])
+        return weights.placed_like(flat[key], x, where, key)
 
     return jax.tree_util.tree_map_with_path(leaf, params)
 
@@ -419,15 +399,7 @@ def model_from_checkpoint(
     abstract = nnx.eval_shape(lambda: _create(kind, mcfg, rank, alpha, targets, nnx.Rngs(0)))
     graphdef, state = nnx.split(abstract)
     params = ckpt_lib.restore_params_only(Path(workdir) / "checkpoints", step)
-    flat = _flatten(params)
-
-    def leaf(path, x):
-        key = _names(path)
-        if key not in flat:
-            raise ValueError(f"{workdir}: the checkpoint lacks parameter {'/'.join(key)}")
-        return jnp.asarray(flat[key], x.dtype)
-
-    state = jax.tree_util.tree_map_with_path(leaf, state)
+    state = weights.restored(state, weights.flatten(params), str(workdir))
     return nnx.merge(graphdef, state), assets
 
 
