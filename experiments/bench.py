@@ -14,10 +14,21 @@ rendered frames/s of our camera, and, side by side, `mujoco.Renderer` (OpenGL) f
 same scene and resolution. A "frame" is one view's RGB + depth + segmentation image.
 """
 
+import ctypes.util
 import os
 
-# The OpenGL renderer column needs EGL, chosen before anything imports mujoco.
-os.environ.setdefault("MUJOCO_GL", "egl")
+
+def gl_backend(find_library=ctypes.util.find_library) -> str | None:
+    """MUJOCO_GL for the OpenGL renderer column: "egl" (headless) where the EGL library is
+    installed; None (MuJoCo's default, the column then reports itself unavailable) where it is
+    not, since `import mujoco` itself fails with MUJOCO_GL=egl and no EGL, and would take every
+    benchmark down with it. A MUJOCO_GL already set is left alone."""
+    return "egl" if find_library("EGL") else None
+
+
+# Chosen before anything imports mujoco.
+if "MUJOCO_GL" not in os.environ and gl_backend():
+    os.environ["MUJOCO_GL"] = "egl"
 
 import dataclasses
 import time
@@ -45,7 +56,7 @@ class EnvBench:
     camera_backend: str = "auto"  # caster: "auto" (fused on CPU, else flat), "fused", "flat", "mjx"
     camera_tile: int = 16  # pixel tile side the fused caster culls geoms against (0: whole view)
     parts: tuple[str, ...] = ("physics", "control", "control_render", "render")  # what to time
-    gl: bool = True  # also time mujoco.Renderer (needs EGL; MUJOCO_GL=egl is set for it)
+    gl: bool = True  # also time mujoco.Renderer (headless through EGL where it is installed)
     gl_frames: int = 40  # frames rendered by mujoco.Renderer per view
     json: str | None = None  # write the results here
 

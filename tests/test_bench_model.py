@@ -186,3 +186,12 @@ def test_torch_script_checks_the_jax_result_before_timing(tmp_path):
     path.write_text(json.dumps({"benchmark": "train", "config": config | {"batch_size": 999}}))
     with pytest.raises(SystemExit, match="batch_size=999 there"):
         torch_t5_bench.main(["--preset", "debug", "--jax-json", str(path)])
+
+
+def test_bench_asks_for_egl_only_where_it_is_installed():
+    """`import mujoco` fails outright with MUJOCO_GL=egl on a machine without EGL, and the
+    benchmark script imports mujoco for every subcommand: it must not set egl there."""
+    from experiments import bench
+
+    assert bench.gl_backend(lambda name: "libEGL.so.1" if name == "EGL" else None) == "egl"
+    assert bench.gl_backend(lambda name: None) is None
