@@ -18,17 +18,20 @@ import ctypes.util
 import os
 
 
-def gl_backend(find_library=ctypes.util.find_library) -> str | None:
-    """MUJOCO_GL for the OpenGL renderer column: "egl" (headless) where the EGL library is
-    installed; None (MuJoCo's default, the column then reports itself unavailable) where it is
-    not, since `import mujoco` itself fails with MUJOCO_GL=egl and no EGL, and would take every
-    benchmark down with it. A MUJOCO_GL already set is left alone."""
-    return "egl" if find_library("EGL") else None
+def gl_backend(find_library=ctypes.util.find_library, display: str | None = None) -> str | None:
+    """MUJOCO_GL for the OpenGL renderer column, chosen before anything imports mujoco: "egl"
+    (headless) where the EGL library is installed; else MuJoCo's default (None) where a display
+    is; else "disable" -- `import mujoco` itself fails with MUJOCO_GL=egl and no EGL, and would
+    take every benchmark down with it. The column then reports itself unavailable."""
+    if find_library("EGL"):
+        return "egl"
+    return None if display else "disable"
 
 
-# Chosen before anything imports mujoco.
-if "MUJOCO_GL" not in os.environ and gl_backend():
-    os.environ["MUJOCO_GL"] = "egl"
+if "MUJOCO_GL" not in os.environ:  # a MUJOCO_GL already set is left alone
+    _gl = gl_backend(display=os.environ.get("DISPLAY"))
+    if _gl:
+        os.environ["MUJOCO_GL"] = _gl
 
 import dataclasses
 import time

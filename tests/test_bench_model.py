@@ -193,5 +193,8 @@ def test_bench_asks_for_egl_only_where_it_is_installed():
     benchmark script imports mujoco for every subcommand: it must not set egl there."""
     from experiments import bench
 
-    assert bench.gl_backend(lambda name: "libEGL.so.1" if name == "EGL" else None) == "egl"
-    assert bench.gl_backend(lambda name: None) is None
+    egl, none = {"EGL": "libEGL.so.1"}.get, {}.get  # find_library stand-ins
+    assert bench.gl_backend(egl) == "egl"
+    assert bench.gl_backend(egl, display=":0") == "egl"
+    assert bench.gl_backend(none, display=":0") is None  # MuJoCo's default, through the display
+    assert bench.gl_backend(none) == "disable"
