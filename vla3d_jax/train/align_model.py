@@ -219,10 +219,10 @@ def load_pretrained(
 
     def leaf(path, x):
         names = weights.param_names(path)
-        if names[0] not in sources or names[-1] in ("lora_a", "lora_b"):
+        if names[0] not in sources or weights.is_adapter(names):
             return x
         source = sources[names[0]][0]
-        key = names if source == "llm" else tuple(n for n in names if n != "base")
+        key = names if source == "llm" else weights.base_key(names)
         if key not in flat:
             raise ValueError(
                 f"{where.get(source, source)}: no parameter {'/'.join(key)} (another preset?)"
@@ -241,7 +241,7 @@ def trainable_mask(params: Any, condition: str = "projector", lora_rank: int = 4
         names = weights.param_names(path)
         if names[:1] == ("projector",):
             return condition == "projector"
-        return bool(lora_rank) and names[-1:] in (("lora_a",), ("lora_b",))
+        return bool(lora_rank) and weights.is_adapter(names)
 
     more = jax.tree_util.tree_map_with_path(extra, params)
     return jax.tree.map(lambda a, b: bool(a or b), base, more)

@@ -203,10 +203,6 @@ class HeldOut:
 # ------------------------------------------------------------------------------ weights
 
 
-def _is_adapter(names: tuple[str, ...]) -> bool:
-    return names[-1:] in (("lora_a",), ("lora_b",))
-
-
 def trainable_mask(kind: str, lora_rank: int) -> Callable[[Any], Any]:
     """Bool per parameter leaf: LoRA adapters only with a rank, else all but the frozen VAE."""
 
@@ -214,7 +210,7 @@ def trainable_mask(kind: str, lora_rank: int) -> Callable[[Any], Any]:
         def trains(path, _):
             names = weights.param_names(path)
             if lora_rank:
-                return _is_adapter(names)
+                return weights.is_adapter(names)
             return not (kind == "rgbd" and names[:1] == ("vae",))
 
         return jax.tree_util.tree_map_with_path(trains, params)
@@ -230,9 +226,9 @@ def load_into(params: Any, source: dict, where: str, only: tuple[str, ...] = ())
 
     def leaf(path, x):
         names = weights.param_names(path)
-        if _is_adapter(names) or (only and names[: len(only)] != only):
+        if weights.is_adapter(names) or (only and names[: len(only)] != only):
             return x
-        key = tuple(n for n in names if n != "base")
+        key = weights.base_key(names)
         if key not in flat:
             raise ValueError(f"{where}: no parameter {'/'.join(key)} (another preset or kind?)")
         return weights.placed_like(flat[key], x, where, key)

@@ -170,6 +170,13 @@ def run_config(run: dict[str, Any]) -> PretrainConfig:
     )
 
 
+def run_model_config(run_assets: dict[str, Any], tokenizer: Tokenizer) -> vla_lib.VLAConfig:
+    """The VLAConfig of a pretraining run from its checkpoint assets (its stored config and the
+    dataset features it trained on)."""
+    info = {"features": run_assets["dataset_features"]}
+    return model_config(run_config(run_assets["config"]), tokenizer, info)
+
+
 def model_from_checkpoint(workdir: str | Path, step: int | None = None):
     """(VLAConfig, tokenizer, params as host arrays, assets) of a pretraining checkpoint.
 
@@ -180,8 +187,6 @@ def model_from_checkpoint(workdir: str | Path, step: int | None = None):
     if "tokenizer" not in assets or "config" not in assets:
         raise ValueError(f"{workdir}: not a pretraining checkpoint (assets lack config/tokenizer)")
     tokenizer = Tokenizer.from_bytes(ckpt_lib.decode_bytes(assets["tokenizer"]))
-    vcfg = model_config(
-        run_config(assets["config"]), tokenizer, {"features": assets["dataset_features"]}
-    )
+    vcfg = run_model_config(assets, tokenizer)
     params = ckpt_lib.restore_params_only(directory, step)
     return vcfg, tokenizer, params, assets

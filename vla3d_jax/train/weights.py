@@ -5,6 +5,7 @@ from collections.abc import Mapping
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from vla3d_jax.models import freeze
@@ -13,6 +14,17 @@ from vla3d_jax.models import freeze
 def param_names(path: tuple) -> tuple[str, ...]:
     """A parameter's key path as names from the model root (list indices as strings)."""
     return tuple(map(str, freeze.path_names(path)))
+
+
+def is_adapter(names: tuple[str, ...]) -> bool:
+    """Whether a parameter is a LoRA adapter weight (`models.lora`), which no source holds."""
+    return names[-1:] in (("lora_a",), ("lora_b",))
+
+
+def base_key(names: tuple[str, ...]) -> tuple[str, ...]:
+    """A parameter's names with LoRA wrappers' `base` level dropped: its path in the model the
+    adapters were applied to."""
+    return tuple(n for n in names if n != "base")
 
 
 def flatten(tree: Any, prefix: tuple = ()) -> dict[tuple[str, ...], np.ndarray]:
@@ -46,6 +58,6 @@ def restored(state: Any, flat: Mapping[tuple[str, ...], np.ndarray], where: str)
         key = param_names(path)
         if key not in flat:
             raise ValueError(f"{where}: the checkpoint lacks parameter {'/'.join(key)}")
-        return jax.numpy.asarray(flat[key], x.dtype)
+        return jnp.asarray(flat[key], x.dtype)
 
     return jax.tree_util.tree_map_with_path(leaf, state)
