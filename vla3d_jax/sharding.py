@@ -115,6 +115,16 @@ def shard_params(params: Any, shardings: Any) -> Any:
     return jax.device_put(params, shardings)
 
 
+def jit_once(fn: Callable, mesh: Mesh, out_shardings: Any) -> Callable:
+    """`jax.jit(fn, out_shardings=out_shardings)` for a program that runs once per process, such
+    as parameter initialisation. On CPU, LLVM's backend optimisation is about half of such a
+    program's compile time and buys nothing for a single run (the results are bit-identical), so
+    it is turned off there."""
+    on_cpu = mesh.devices.flat[0].platform == "cpu"
+    options = {"xla_backend_optimization_level": 0} if on_cpu else None
+    return jax.jit(fn, out_shardings=out_shardings, compiler_options=options)
+
+
 def init_sharded(
     create_fn: Callable[[], nnx.Module], mesh: Mesh, cfg: MeshConfig
 ) -> tuple[nnx.GraphDef, nnx.State]:
@@ -126,7 +136,7 @@ def init_sharded(
     """
     graphdef, abstract_state = nnx.split(nnx.eval_shape(create_fn))
     shardings = param_shardings(mesh, abstract_state, cfg)
-    state = jax.jit(lambda: nnx.state(create_fn()), out_shardings=shardings)()
+    state = jit_once(lambda: nnx.state(create_fn()), mesh, shardings)()
     return graphdef, state
 
 

@@ -93,7 +93,7 @@ def abstract_state(
     abstract = jax.tree.map(
         lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh), shapes, shardings
     )
-    jitted = jax.jit(init, out_shardings=shardings)
+    jitted = sharding.jit_once(init, mesh, shardings)
     return graphdef, abstract, lambda: jitted(key_data)
 
 
