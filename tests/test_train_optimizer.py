@@ -195,6 +195,31 @@ def test_accumulation_of_micro_batches_equals_one_big_batch(mesh):
     assert [h["learning_rate"] for h in history[k:]] == [big_history[1]["learning_rate"]] * k
 
 
+def test_quick_compile_gives_the_same_steps(mesh):
+    """`quick_compile` (no LLVM optimisation on CPU) changes compile time; results agree to float
+    rounding (reductions may be summed in another order)."""
+    opt = make_optimizer(tiny_optimizer_config(grad_clip_norm=0.5))
+
+    def run(quick):
+        graphdef, state = state_lib.create(TinyConfig().create, opt, mesh, jax.random.key(0))
+        shardings = state_lib.state_shardings(state)
+        step = step_lib.jit_train_step(
+            step_lib.make_train_step(graphdef, opt, loss_fn), shardings, mesh, quick
+        )
+        evaluate = step_lib.jit_eval_step(
+            step_lib.make_eval_step(graphdef, loss_fn), shardings, mesh, quick
+        )
+        history = []
+        for i in range(3):
+            state, metrics = step(state, _batch(mesh, i), jax.random.key(i))
+            history.append(_host(metrics))
+        history.append(_host(evaluate(state, _batch(mesh, 9), jax.random.key(9))))
+        return _host(nnx.to_pure_dict(state.params)), history
+
+    want, got = run(False), run(True)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7), got, want)
+
+
 def test_nonfinite_step_is_skipped(mesh):
     _, _, state, step = _setup(mesh, tiny_optimizer_config())
     state, _ = step(state, _batch(mesh, 0), jax.random.key(1))

@@ -177,7 +177,9 @@ register(
         model="debug",
         loader=LoaderConfig(batch_size=8, goal_fields=False, read_threads=1),
         optimizer=OptimizerConfig(peak_lr=3e-3, warmup_steps=5, total_steps=40),
-        loop=LoopConfig(num_steps=40, log_every=5, eval_every=20, checkpoint_every=20),
+        loop=LoopConfig(
+            num_steps=40, log_every=5, eval_every=20, checkpoint_every=20, quick_compile=True
+        ),
         eval_batches=2,
     ),
 )
@@ -201,7 +203,8 @@ def _diffusion_debug(kind: str, **kw) -> DiffusionConfig:
         ),
         optimizer=OptimizerConfig(peak_lr=2e-3, init_lr=1e-5, warmup_steps=5, total_steps=40,
                                   end_lr=1e-4, weight_decay=0.01, grad_clip_norm=1.0),
-        loop=LoopConfig(num_steps=40, log_every=5, eval_every=20, checkpoint_every=20),
+        loop=LoopConfig(num_steps=40, log_every=5, eval_every=20, checkpoint_every=20,
+                        quick_compile=True),
         eval_batches=1,
         eval_steps=8,
         **kw,
@@ -291,7 +294,9 @@ register(
             end_lr=1e-4,
             grad_clip_norm=1.0,
         ),  # fmt: skip
-        loop=LoopConfig(num_steps=20, log_every=5, eval_every=10, checkpoint_every=10),
+        loop=LoopConfig(
+            num_steps=20, log_every=5, eval_every=10, checkpoint_every=10, quick_compile=True
+        ),
         eval_batches=1,
     ),
 )

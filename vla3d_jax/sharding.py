@@ -115,14 +115,19 @@ def shard_params(params: Any, shardings: Any) -> Any:
     return jax.device_put(params, shardings)
 
 
+def quick_compile_options(mesh: Mesh) -> dict[str, Any] | None:
+    """XLA compiler options for a program on `mesh` that runs once or a few times: on CPU,
+    LLVM's backend optimisation is turned off (None elsewhere). That takes 40-50% off a model's
+    compile there; results agree to float rounding (parameter initialisation is bit-identical)
+    and the program runs about 2x slower, which a single run (initialisation) or a short debug
+    run does not notice."""
+    return {"xla_backend_optimization_level": 0} if mesh.devices.flat[0].platform == "cpu" else None
+
+
 def jit_once(fn: Callable, mesh: Mesh, out_shardings: Any) -> Callable:
     """`jax.jit(fn, out_shardings=out_shardings)` for a program that runs once per process, such
-    as parameter initialisation. On CPU, LLVM's backend optimisation is about half of such a
-    program's compile time and buys nothing for a single run (the results are bit-identical), so
-    it is turned off there."""
-    on_cpu = mesh.devices.flat[0].platform == "cpu"
-    options = {"xla_backend_optimization_level": 0} if on_cpu else None
-    return jax.jit(fn, out_shardings=out_shardings, compiler_options=options)
+    as parameter initialisation, compiled with `quick_compile_options`."""
+    return jax.jit(fn, out_shardings=out_shardings, compiler_options=quick_compile_options(mesh))
 
 
 def init_sharded(

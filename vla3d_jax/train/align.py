@@ -228,7 +228,9 @@ def run_align(cfg: AlignConfig) -> dict[str, float]:
     )
     loss_fn, eval_loss = _loss_fns(cfg)
     train_iter = Loader(data, "train", cfg.loader_config, src.tokenizer)
-    eval_fn = held_out_eval(eval_loss, _HeldOut(cfg, data, src.tokenizer), mesh)
+    eval_fn = held_out_eval(
+        eval_loss, _HeldOut(cfg, data, src.tokenizer), mesh, quick_compile=cfg.loop.quick_compile
+    )
     assets = {
         "config": json.loads(json.dumps(dataclasses.asdict(cfg))),
         "data": list(data),

@@ -350,7 +350,11 @@ def run_diffusion(cfg: DiffusionConfig) -> dict[str, float]:
     optimizer = make_optimizer(cfg.optimizer, trainable_mask(cfg.kind, cfg.lora_rank))
     loss_fn = vae_loss_fn(cfg.vae_kl_weight) if cfg.kind == "vae" else goal_loss_fn
     eval_loss = diffusion_eval.eval_loss_fn(cfg.kind, cfg.eval_steps, cfg.eval_guidance or None)
-    eval_fn = held_out_eval(eval_loss, HeldOut(cfg, tokenizer), mesh) if cfg.eval_batches else None
+    eval_fn = None
+    if cfg.eval_batches:
+        eval_fn = held_out_eval(
+            eval_loss, HeldOut(cfg, tokenizer), mesh, quick_compile=cfg.loop.quick_compile
+        )
     assets = {
         "kind": cfg.kind,
         "config": json.loads(json.dumps(dataclasses.asdict(cfg))),

@@ -55,6 +55,9 @@ class LoopConfig:
     seed: int = 0  # base key of the run: model init and every step's rng derive from it
     progress: bool = True  # show a tqdm progress bar (process 0)
     tensorboard: bool = True  # write TensorBoard event files beside metrics.jsonl
+    # CPU only: compile the train and eval steps without LLVM's backend optimisation (about 40%
+    # less compile time, steps about 2x slower): for debug runs of up to a few hundred steps.
+    quick_compile: bool = False
 
     def __post_init__(self):
         for field in ("num_steps", "log_every", "checkpoint_every", "keep", "max_nonfinite"):
@@ -102,11 +105,12 @@ def held_out_eval(
     batches: Callable[[], Iterable[Mapping[str, Any]]],
     mesh: Mesh,
     seed: int = 0,
+    quick_compile: bool = False,
 ) -> EvalFn:
     """An `EvalFn` averaging `loss_fn`'s metrics over the held-out batches `batches()` yields
     (a fresh iterable each call, so every evaluation sees the same data), with a fixed rng per
     batch index. Means with a count (`metrics_log.count_key`) are weighted by it, the rest get
-    equal weight per batch."""
+    equal weight per batch. `quick_compile` as `LoopConfig.quick_compile`."""
     # Keyed by identity: a run passes the same graphdef every time, and graphdefs of models
     # holding lists in their attributes (e.g. conv padding) are not hashable.
     jitted: list[tuple[nnx.GraphDef, Callable]] = []
@@ -116,7 +120,7 @@ def held_out_eval(
             if known is graphdef:
                 return fn
         fn = step_lib.jit_eval_step(
-            step_lib.make_eval_step(graphdef, loss_fn), state_shardings(state), mesh
+            step_lib.make_eval_step(graphdef, loss_fn), state_shardings(state), mesh, quick_compile
         )
         jitted.append((graphdef, fn))
         return fn
@@ -183,7 +187,10 @@ def train(
     )()
     graphdef, abstract, init = abstract_state(model_fn, optimizer, mesh, init_rng, mesh_cfg)
     train_step = step_lib.jit_train_step(
-        step_lib.make_train_step(graphdef, optimizer, loss_fn), state_shardings(abstract), mesh
+        step_lib.make_train_step(graphdef, optimizer, loss_fn),
+        state_shardings(abstract),
+        mesh,
+        loop_cfg.quick_compile,
     )
     with contextlib.ExitStack() as cleanup:  # closes in reverse order, whatever happens
         checkpoints = cleanup.enter_context(

@@ -128,7 +128,9 @@ def run_pretrain(cfg: PretrainConfig) -> dict[str, float]:
     trainable = None if cfg.freeze == "all" else _paper_mask
     optimizer = make_optimizer(cfg.optimizer, trainable)
     train_iter = Loader(cfg.data, "train", cfg.loader, tokenizer)
-    eval_fn = held_out_eval(vla_lib.eval_loss_fn, _HeldOut(cfg, tokenizer), mesh)
+    eval_fn = held_out_eval(
+        vla_lib.eval_loss_fn, _HeldOut(cfg, tokenizer), mesh, quick_compile=cfg.loop.quick_compile
+    )
     assets = {
         "config": json.loads(json.dumps(dataclasses.asdict(cfg))),
         "tokenizer": ckpt_lib.encode_bytes(tokenizer.to_bytes()),

@@ -140,15 +140,18 @@ def jit_train_step(
     train_step: Callable[[TrainState, Batch, jax.Array], tuple[TrainState, Metrics]],
     state_shardings: TrainState,
     mesh: Mesh,
+    quick_compile: bool = False,
 ) -> Callable[[TrainState, Batch, jax.Array], tuple[TrainState, Metrics]]:
     """`jax.jit` of a train step: state donated and kept on its shardings, batch on the
-    mesh's batch sharding, rng and metrics replicated."""
+    mesh's batch sharding, rng and metrics replicated. `quick_compile`: compile with
+    `sharding.quick_compile_options` (for short runs on CPU)."""
     replicated = NamedSharding(mesh, P())
     return jax.jit(
         train_step,
         in_shardings=(state_shardings, sharding.batch_sharding(mesh), replicated),
         out_shardings=(state_shardings, replicated),
         donate_argnums=(0,),
+        compiler_options=sharding.quick_compile_options(mesh) if quick_compile else None,
     )
 
 
@@ -156,11 +159,14 @@ def jit_eval_step(
     eval_step: Callable[[TrainState, Batch, jax.Array], Metrics],
     state_shardings: TrainState,
     mesh: Mesh,
+    quick_compile: bool = False,
 ) -> Callable[[TrainState, Batch, jax.Array], Metrics]:
-    """`jax.jit` of an eval step (nothing donated) with the train step's shardings."""
+    """`jax.jit` of an eval step (nothing donated) with the train step's shardings;
+    `quick_compile` as for `jit_train_step`."""
     replicated = NamedSharding(mesh, P())
     return jax.jit(
         eval_step,
         in_shardings=(state_shardings, sharding.batch_sharding(mesh), replicated),
         out_shardings=replicated,
+        compiler_options=sharding.quick_compile_options(mesh) if quick_compile else None,
     )
