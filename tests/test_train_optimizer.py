@@ -23,11 +23,14 @@ def mesh():
     return sharding.make_mesh(sharding.MeshConfig(data=4, fsdp=2))
 
 
-def _setup(mesh, opt_cfg, trainable=None, loss=loss_fn, seed=0):
+def _setup(mesh, opt_cfg, trainable=None, loss=loss_fn, seed=0, quick_compile=False):
     opt = make_optimizer(opt_cfg, trainable=trainable)
     graphdef, state = state_lib.create(TinyConfig().create, opt, mesh, jax.random.key(seed))
     step = step_lib.jit_train_step(
-        step_lib.make_train_step(graphdef, opt, loss), state_lib.state_shardings(state), mesh
+        step_lib.make_train_step(graphdef, opt, loss),
+        state_lib.state_shardings(state),
+        mesh,
+        quick_compile,
     )
     return opt, graphdef, state, step
 
@@ -198,16 +201,16 @@ def test_accumulation_of_micro_batches_equals_one_big_batch(mesh):
 def test_quick_compile_gives_the_same_steps(mesh):
     """`quick_compile` (no LLVM optimisation on CPU) changes compile time; results agree to float
     rounding (reductions may be summed in another order)."""
-    opt = make_optimizer(tiny_optimizer_config(grad_clip_norm=0.5))
 
     def run(quick):
-        graphdef, state = state_lib.create(TinyConfig().create, opt, mesh, jax.random.key(0))
-        shardings = state_lib.state_shardings(state)
-        step = step_lib.jit_train_step(
-            step_lib.make_train_step(graphdef, opt, loss_fn), shardings, mesh, quick
+        _, graphdef, state, step = _setup(
+            mesh, tiny_optimizer_config(grad_clip_norm=0.5), quick_compile=quick
         )
         evaluate = step_lib.jit_eval_step(
-            step_lib.make_eval_step(graphdef, loss_fn), shardings, mesh, quick
+            step_lib.make_eval_step(graphdef, loss_fn),
+            state_lib.state_shardings(state),
+            mesh,
+            quick,
         )
         history = []
         for i in range(3):

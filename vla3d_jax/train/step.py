@@ -151,7 +151,7 @@ def jit_train_step(
         in_shardings=(state_shardings, sharding.batch_sharding(mesh), replicated),
         out_shardings=(state_shardings, replicated),
         donate_argnums=(0,),
-        compiler_options=sharding.quick_compile_options(mesh) if quick_compile else None,
+        compiler_options=sharding.quick_compile_options(mesh, quick_compile),
     )
 
 
@@ -168,5 +168,5 @@ def jit_eval_step(
         eval_step,
         in_shardings=(state_shardings, sharding.batch_sharding(mesh), replicated),
         out_shardings=replicated,
-        compiler_options=sharding.quick_compile_options(mesh) if quick_compile else None,
+        compiler_options=sharding.quick_compile_options(mesh, quick_compile),
     )
