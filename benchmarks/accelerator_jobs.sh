@@ -5,8 +5,8 @@
 #
 #     bash benchmarks/accelerator_jobs.sh [OUT] [JOB ...]     # default OUT: runs/accelerator
 #
-# With JOB names only those run (in the order below). PyTorch and diffusers must be installed
-# beside the project for torch_unet (they are not dependencies).
+# With JOB names only those run (in the order below). Done and recorded since the script was
+# written: bench diffusion, the PyTorch UNet, the 1000-chain expert timing, bench infer voxel.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:-runs/accelerator}
@@ -24,20 +24,24 @@ job() {  # job NAME SECONDS COMMAND...
   echo "== $name: exit $?, $((SECONDS - t0)) s" | tee -a "$OUT/jobs.txt"
 }
 
-job bench_diffusion 300 python -m experiments.bench diffusion --preset small \
-  --json "$OUT/diffusion_small.json"
-job torch_unet 120 python -m experiments.torch_unet_bench --preset small \
-  --jax-json "$OUT/diffusion_small.json" --json "$OUT/torch_unet_small.json"
 job generate_calvin 300 python -m experiments.generate_data --config generate_calvin \
   --out data/calvin --episodes 512 --episodes-per-shard 128 --resume
+# The pretraining loader alone (batch 32, no goal fields), read threads only vs worker processes.
+job loader_threads 120 python -m experiments.bench data --data data/calvin --loader-batches 100 \
+  --loader.batch-size 32 --loader.no-goal-fields --json "$OUT/loader_threads.json"
+job loader_workers 120 python -m experiments.bench data --data data/calvin --loader-batches 100 \
+  --loader.batch-size 32 --loader.no-goal-fields --loader.workers 8 --json "$OUT/loader_workers.json"
+# metrics.jsonl logs input_ms and wait_ms: whether the input or the device holds the loop back.
 job pretrain_small 900 python -m experiments.pretrain --config pretrain_small \
-  --workdir runs/pretrain_small --overwrite --sampler voxel --loop.max-minutes 13.5 \
-  --optimizer.total-steps 18000 --loop.num-steps 18000
+  --workdir runs/pretrain_small --overwrite --sampler voxel --loader.workers 8 \
+  --loop.max-minutes 13.5 --optimizer.total-steps 8000 --loop.num-steps 8000
 job offline_3d 200 python -m experiments.evaluate --suite offline \
   --checkpoint runs/pretrain_small --out "$OUT/offline_3d"
-job calvin_expert_1000 300 python -m experiments.evaluate --suite calvin --policy expert \
-  --chains 1000 --out "$OUT/calvin_expert_1000"
-job infer_voxel 120 python -m experiments.bench infer --preset small --num-beams 1 \
-  --sampler voxel --json "$OUT/infer_small_voxel.json"
+# The small model as the policy, timed over the full protocols (it is trained on CALVIN-like
+# data only, so the RLBench-like columns measure the engine, not a trained skill).
+job calvin_model_1000 420 python -m experiments.evaluate --suite calvin --policy checkpoint \
+  --checkpoint runs/pretrain_small --chains 1000 --out "$OUT/calvin_model_1000"
+job rlbench_model 420 python -m experiments.evaluate --suite rlbench --policy checkpoint \
+  --checkpoint runs/pretrain_small --out "$OUT/rlbench_model"
 job train_b128 180 python -m experiments.bench train --batch-size 128 \
   --json "$OUT/train_b128.json"

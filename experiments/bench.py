@@ -4,6 +4,7 @@
     python -m experiments.bench env --batch-sizes 1 64 1024 4096 --json env.json   # on a GPU
     python -m experiments.bench env --help
     python -m experiments.bench data --config generate_calvin --episodes 256 --json data.json
+    python -m experiments.bench data --data data/calvin --loader.workers 8   # the loader alone
     python -m experiments.bench train --json train.json    # small preset on a GPU, debug on CPU
     python -m experiments.bench infer --json infer.json    # action latency (batch 1), throughput
     python -m experiments.bench diffusion --json diffusion.json  # train images/s, DDIM latency
@@ -43,6 +44,7 @@ import jax.numpy as jnp
 import tyro
 
 from envs_mjx.camera import resolve_backend
+from vla3d_jax.data.pipeline import LoaderConfig
 from vla3d_jax.runtime import enable_compilation_cache, hardware, write_json
 
 
@@ -248,22 +250,17 @@ class DataBench:
     episodes: int = 32  # episodes generated (the first batch also pays the compile)
     episodes_per_shard: int = 8  # worlds per batch
     out: str = ""  # where the dataset goes ("": a temporary directory, removed afterwards)
+    data: str = ""  # time only the loader, on this existing dataset (nothing is generated)
     loader_batches: int = 20  # batches timed through the Grain loader
-    batch_size: int = 16
+    loader: LoaderConfig = LoaderConfig(batch_size=16)  # the timed loader (--loader.workers ...)
     json: str | None = None  # write the results here
 
 
-def bench_data(cfg: DataBench) -> dict[str, Any]:
-    import shutil
-    import tempfile
-
+def _time_generation(cfg: DataBench, out: str) -> dict[str, Any]:
     from vla3d_jax import configs
     from vla3d_jax.data import generate as gen
     from vla3d_jax.data.generate import GenerateConfig
-    from vla3d_jax.data.pipeline import Loader, LoaderConfig
-    from vla3d_jax.tokenizer import Tokenizer
 
-    out = cfg.out or tempfile.mkdtemp(prefix="bench-data-")
     base = configs.get_config(cfg.config, GenerateConfig)
     gcfg = dataclasses.replace(
         base, out=out, episodes=cfg.episodes, episodes_per_shard=cfg.episodes_per_shard,
@@ -284,34 +281,62 @@ def bench_data(cfg: DataBench) -> dict[str, Any]:
     finally:
         gen._batch = real
     steady = times[1:] or times
-    per_batch = gcfg.episodes_per_shard
     records = sum(info["num_records"].values())
-    tok = Tokenizer.load(f"{out}/tokenizer")
-    loader = Loader([out], "train", LoaderConfig(batch_size=cfg.batch_size), tok)
-    next(loader)  # start-up
-    t0 = time.perf_counter()
-    for _ in range(cfg.loader_batches):
-        next(loader)
-    loader_s = time.perf_counter() - t0
-    result = {
-        "benchmark": "data",
-        "config": dataclasses.asdict(cfg),
-        "hardware": _hardware(),
+    return {
         "image_size": list(gcfg.record.image_size),
         "views": list(gcfg.record.views),
         "first_batch_s": times[0],
-        "episodes_per_s": per_batch * len(steady) / sum(steady),
+        "episodes_per_s": gcfg.episodes_per_shard * len(steady) / sum(steady),
         "samples_per_s": records / len(times) * len(steady) / sum(steady),
         "samples_per_episode": records / max(info["episodes"]["kept"], 1),
-        "loader_samples_per_s": cfg.loader_batches * cfg.batch_size / loader_s,
     }
+
+
+def _time_loader(cfg: DataBench, out: str) -> dict[str, Any]:
+    from vla3d_jax.data.pipeline import Loader
+    from vla3d_jax.tokenizer import Tokenizer
+
+    tok = Tokenizer.load(f"{out}/tokenizer")
+    t0 = time.perf_counter()
+    with Loader([out], "train", cfg.loader, tok) as loader:
+        next(loader)  # start-up (worker processes, first reads)
+        first = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        for _ in range(cfg.loader_batches):
+            next(loader)
+        loader_s = time.perf_counter() - t0
+    return {
+        "loader_first_batch_s": first,
+        "loader_samples_per_s": cfg.loader_batches * cfg.loader.batch_size / loader_s,
+    }
+
+
+def bench_data(cfg: DataBench) -> dict[str, Any]:
+    import shutil
+    import tempfile
+
+    result: dict[str, Any] = {
+        "benchmark": "data", "config": dataclasses.asdict(cfg), "hardware": _hardware(),
+    }  # fmt: skip
+    out = cfg.data or cfg.out or tempfile.mkdtemp(prefix="bench-data-")
+    try:
+        if not cfg.data:
+            result |= _time_generation(cfg, out)
+        result |= _time_loader(cfg, out)
+    finally:
+        if not (cfg.data or cfg.out):
+            shutil.rmtree(out, ignore_errors=True)
+    loader = cfg.loader
     print(
-        f"{'first batch s':>14} {'episodes/s':>11} {'samples/s':>10} {'loader samples/s':>17}\n"
-        f"{result['first_batch_s']:>14.1f} {result['episodes_per_s']:>11.2f} "
-        f"{result['samples_per_s']:>10.1f} {result['loader_samples_per_s']:>17.1f}"
+        f"{'first batch s':>14} {'episodes/s':>11} {'samples/s':>10} {'loader samples/s':>17}"
+        f"   loader: batch {loader.batch_size}, {loader.read_threads} read threads, "
+        f"{loader.workers} workers, goal fields {'on' if loader.goal_fields else 'off'}"
     )
-    if not cfg.out:
-        shutil.rmtree(out, ignore_errors=True)
+    cells = [
+        format(result[k], f) if k in result else "-"
+        for k, f in (("first_batch_s", ".1f"), ("episodes_per_s", ".2f"), ("samples_per_s", ".1f"))
+    ]
+    print(f"{cells[0]:>14} {cells[1]:>11} {cells[2]:>10} {result['loader_samples_per_s']:>17.1f}")
     return result
 
 

@@ -52,7 +52,9 @@ def main(argv: list[str] | None = None) -> dict:
     run = diffusion.config_from_dict(diffusion.DiffusionConfig, assets["config"])
     run = dataclasses.replace(run, data=args.data or run.data)
     kind, tokenizer = run.kind, load_dataset_tokenizer(run.data[0])
-    grid_loader = dataclasses.replace(run.loader, batch_size=args.samples, num_epochs=None)
+    grid_loader = dataclasses.replace(
+        run.loader, batch_size=args.samples, num_epochs=None, workers=0
+    )
     batch = diffusion.trim_batch(next(Loader(run.data, "val", grid_loader, tokenizer)))
     rows = diffusion_eval.grid_rows(
         kind, model, batch, jax.random.key(args.seed), args.steps, args.guidance or None

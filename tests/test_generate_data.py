@@ -103,6 +103,44 @@ def test_loader_batches_sharded_and_resumable(first):
     assert (np.asarray(next(only)["mode"]) == 1).all()
 
 
+def test_loader_workers_resume_exactly_and_refuse_another_count(first):
+    out, _ = first
+    tok = Tokenizer.load(out / "tokenizer")
+    cfg = LoaderConfig(batch_size=4, read_threads=1, workers=2)
+    with Loader([out], "train", cfg, tok) as loader:
+        first_batch = next(loader)
+        assert type(first_batch["rgb"]) is np.ndarray  # copied out of shared memory
+        state = loader.get_state()
+        assert json.loads(json.dumps(state)) == state and state["workers"] == 2
+        nxt = next(loader)
+        loader.set_state(state)
+        again = next(loader)
+    for k in nxt:
+        np.testing.assert_array_equal(nxt[k], again[k])
+    # The workers' batches are records of the split (in another order than one process's).
+    once = LoaderConfig(batch_size=1, read_threads=1, num_epochs=1)
+    with Loader([out], "train", once, tok) as single:
+        answers = {tuple(b["answer_ids"][0]) for b in single}
+        with pytest.raises(ValueError, match="workers=2.*workers=0"):
+            single.set_state(state)  # a state of the 2-worker loader
+    assert {tuple(r) for b in (first_batch, nxt) for r in b["answer_ids"]} <= answers
+    with pytest.raises(ValueError, match="LoaderConfig.workers must be >= 0"):
+        LoaderConfig(workers=-1)
+
+
+def test_bench_data_times_the_loader_of_an_existing_dataset(first, capsys):
+    from experiments import bench
+
+    out, _ = first
+    before = _files(out)
+    loader = LoaderConfig(batch_size=4, read_threads=1, goal_fields=False)
+    result = bench.bench_data(bench.DataBench(data=str(out), loader=loader, loader_batches=2))
+    assert result["loader_samples_per_s"] > 0 and "episodes_per_s" not in result
+    assert result["config"]["loader"]["goal_fields"] is False
+    assert "goal fields off" in capsys.readouterr().out
+    assert _files(out) == before  # read, never rewritten or removed
+
+
 def test_family_index_picks_the_records_a_family_scan_finds(first, tmp_path):
     out, info = first
     tok = Tokenizer.load(out / "tokenizer")

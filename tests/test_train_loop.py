@@ -48,7 +48,7 @@ def _train_records(workdir):
     records = {}
     for r in metrics_log.read_metrics(workdir):
         if "loss" in r:
-            records[r["step"]] = {k: v for k, v in r.items() if k != "steps_per_sec"}
+            records[r["step"]] = {k: v for k, v in r.items() if k not in loop.TIMING_KEYS}
     return records
 
 
@@ -111,6 +111,18 @@ def test_resume_with_a_grain_iterator(tmp_path, mesh):
     _assert_trees_equal(_params(tmp_path / "memory"), _params(tmp_path / "straight"))
 
 
+def test_an_iterator_with_close_is_closed_when_training_ends(tmp_path, mesh):
+    class Closing(ArrayIterator):
+        closed = 0
+
+        def close(self):
+            self.closed += 1
+
+    it = Closing()
+    _train(tmp_path, mesh, 2, it=it)
+    assert it.closed == 1
+
+
 def test_run_directory_is_refused_without_resume_or_overwrite(tmp_path, mesh):
     _train(tmp_path, mesh, 2)
     with pytest.raises(FileExistsError, match="--resume.*--overwrite"):
@@ -144,6 +156,8 @@ def test_metrics_jsonl_and_tensorboard_are_written(tmp_path, mesh):
     losses = [(step, value) for step, tag, value in scalars if tag == "loss"]
     assert losses == [(r["step"], pytest.approx(r["loss"], rel=1e-6)) for r in records]
     assert {tag for _, tag, _ in scalars} >= {"learning_rate", "grad_norm", "steps_per_sec"}
+    # Host timings of each log window: input (next batch) and the wait for the step, in ms.
+    assert all(r[k] >= 0.0 for r in records for k in loop.TIMING_KEYS)
     # The writer appends: a second writer on the same directory keeps what is there.
     with metrics_log.MetricsWriter(tmp_path, start_step=3, tensorboard=False) as writer:
         writer.write(4, {"loss": float("nan")})

@@ -51,7 +51,13 @@ class LoaderConfig:
     weights: tuple[float, ...] = ()  # per dataset mixing weights; () = sqrt(size)
     seed: int = 0  # shuffle seed
     num_epochs: int | None = None  # None: repeat forever
-    read_threads: int = 4  # Grain read threads (threads, not processes)
+    read_threads: int = 4  # Grain read threads (threads, not processes; per worker if any)
+    # Grain worker processes that decode and batch (0: this process's read threads alone).
+    # Decoding holds the GIL for part of each record, so threads alone level off at a few
+    # hundred samples/s; workers scale with the host's cores. Each worker reads an interleaved
+    # slice of the shuffled order: the batches depend on `workers`, and a run resumes only
+    # with the number it started with. Held-out loaders always use 0 (the same batches).
+    workers: int = 0
     goal_fields: bool = True  # decode goal images and clouds (off for LLM-only training)
     # Object boxes of goal samples: "stored" (in the answer's goal span), "prompt" (also in the
     # prompt) or "none" (removed); see `templates.goal_box_variant`.
@@ -60,6 +66,8 @@ class LoaderConfig:
     def __post_init__(self):
         if self.batch_size < 1:
             raise ValueError(f"LoaderConfig.batch_size must be >= 1, got {self.batch_size}")
+        if self.workers < 0:
+            raise ValueError(f"LoaderConfig.workers must be >= 0, got {self.workers}")
         unknown = set(self.families) - set(FAMILIES)
         if unknown:
             raise ValueError(f"LoaderConfig.families: unknown {sorted(unknown)}")
@@ -253,11 +261,17 @@ def make_dataset(
             f"{jax.process_count()} processes"
         )
     opts = grain.ReadOptions(num_threads=cfg.read_threads, prefetch_buffer_size=2 * per_process)
-    return ds.to_iter_dataset(opts).batch(per_process, drop_remainder=True)
+    batches = ds.to_iter_dataset(opts).batch(per_process, drop_remainder=True)
+    if cfg.workers:
+        mp = grain.MultiprocessingOptions(num_workers=cfg.workers, per_worker_buffer_size=2)
+        batches = batches.mp_prefetch(mp)
+    return batches
 
 
 class Loader:
-    """Iterator of globally sharded batches with a checkpointable position."""
+    """Iterator of globally sharded batches with a checkpointable position. With
+    `LoaderConfig.workers` it owns worker processes: `close()` it (or use it as a context
+    manager) when done; they are also stopped when it is garbage-collected."""
 
     def __init__(
         self,
@@ -275,10 +289,31 @@ class Loader:
 
     def __next__(self) -> dict[str, Any]:
         batch = next(self._it)
+        if self.cfg.workers:  # shared-memory arrays from the workers -> plain arrays (freed)
+            batch = {k: np.array(v) for k, v in batch.items()}
         return batch if self.mesh is None else sharding.shard_batch(batch, self.mesh)
 
     def get_state(self) -> dict[str, Any]:
-        return self._it.get_state()
+        state = self._it.get_state()
+        return {"workers": self.cfg.workers, "grain": state} if self.cfg.workers else state
 
     def set_state(self, state: dict[str, Any]) -> None:
-        self._it.set_state(state)
+        workers = state.get("workers", 0) if "grain" in state else 0
+        if workers != self.cfg.workers:
+            raise ValueError(
+                f"loader state saved with LoaderConfig.workers={workers}, but this loader has "
+                f"workers={self.cfg.workers}: each worker reads its own slice of the order, so a "
+                f"run resumes only with the number of workers it started with ({workers})"
+            )
+        self._it.set_state(state["grain"] if workers else state)
+
+    def close(self) -> None:
+        close = getattr(self._it, "close", None)
+        if close is not None:
+            close()
+
+    def __enter__(self) -> "Loader":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

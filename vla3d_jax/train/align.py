@@ -192,7 +192,7 @@ class _HeldOut:
         self.cfg, self.data, self.tokenizer = cfg, data, tokenizer
 
     def __call__(self):
-        loader_cfg = dataclasses.replace(self.cfg.loader_config, num_epochs=None, seed=0)
+        loader_cfg = dataclasses.replace(self.cfg.loader_config, num_epochs=None, seed=0, workers=0)
         loader = Loader(self.data, "val", loader_cfg, self.tokenizer)
         for _, batch in zip(range(self.cfg.eval_batches), loader, strict=False):
             yield batch

@@ -145,6 +145,9 @@ class TrimmedLoader:
     def set_state(self, state) -> None:
         self.loader.set_state(state)
 
+    def close(self) -> None:
+        self.loader.close()
+
 
 def trim_batch(batch: dict[str, Any]) -> dict[str, Any]:
     out = {k: batch[k] for k in _KEEP if k in batch}
@@ -194,7 +197,7 @@ class HeldOut:
         self.cfg, self.tokenizer = cfg, tokenizer
 
     def __call__(self):
-        loader_cfg = dataclasses.replace(self.cfg.loader, num_epochs=None, seed=0)
+        loader_cfg = dataclasses.replace(self.cfg.loader, num_epochs=None, seed=0, workers=0)
         loader = Loader(self.cfg.data, "val", loader_cfg, self.tokenizer)
         for _, batch in zip(range(self.cfg.eval_batches), loader, strict=False):
             yield trim_batch(batch)
@@ -310,8 +313,8 @@ def build(cfg: DiffusionConfig, tokenizer, info: dict) -> tuple[Any, dict, Calla
                 f"DiffusionConfig.vae_workdir={cfg.vae_workdir!r} is a {vae_assets['kind']!r} "
                 "run, not an autoencoder ('vae') run"
             )
-        loader = TrimmedLoader(Loader(cfg.data, "train", cfg.loader, tokenizer))
-        scale = latent_scale(vae_model, [next(loader) for _ in range(4)])
+        with Loader(cfg.data, "train", cfg.loader, tokenizer) as loader:
+            scale = latent_scale(vae_model, [trim_batch(next(loader)) for _ in range(4)])
         vae = dataclasses.replace(vae_model.cfg, scaling_factor=scale, dtype=dtype)
         mcfg = rgbd_config(cfg, vae, image_size, tokenizer.vocab_size, dtype)
         source = {"vae": ckpt_lib.restore_params_only(Path(cfg.vae_workdir) / "checkpoints")}

@@ -39,6 +39,10 @@ CHECKPOINT_DIR = "checkpoints"
 EvalFn = Callable[[nnx.GraphDef, TrainState], Mapping[str, float]]
 
 
+# Host timings on each metrics line (see `train`): they differ between otherwise equal runs.
+TIMING_KEYS = ("steps_per_sec", "input_ms", "wait_ms")
+
+
 class NonFiniteError(FloatingPointError):
     """Raised when too many consecutive train steps had a non-finite loss or gradient."""
 
@@ -164,7 +168,14 @@ def train(
     parameters to the ones to start from (e.g. pretrained weights, placed on the given leaves'
     shardings); it is not applied on resume. On KeyboardInterrupt the current
     state is checkpointed before the interrupt propagates. If `train_iter` runs out early the
-    run ends there (with a warning), checkpointed as if it were the last step.
+    run ends there (with a warning), checkpointed as if it were the last step. A `train_iter`
+    with a `close()` method (a `Loader` with worker processes) is closed when training ends.
+
+    Besides the step's metrics, each log line has `steps_per_sec` and two host timings, means
+    over the steps since the last line: `input_ms`, the time to take the next batch from
+    `train_iter` and place it on the devices (spent while the device runs the step), and
+    `wait_ms`, the time then left waiting for the step to finish. A loop whose `wait_ms` is
+    near zero is held back by its input, not by the device.
     """
     _check_iterator(train_iter)
     workdir = Path(workdir).absolute()
@@ -215,6 +226,8 @@ def train(
             loop_cfg.num_steps, step, enabled=None if loop_cfg.progress else False
         )
         cleanup.callback(progress.close)
+        if callable(getattr(train_iter, "close", None)):
+            cleanup.callback(train_iter.close)
 
         def save(force: bool) -> None:
             checkpoints.save(state, rng=rng, assets=user_assets, data_state=data_state, force=force)
@@ -222,6 +235,7 @@ def train(
         final: dict[str, float] = {}
         data_state = train_iter.get_state()
         last_log = (step, time.perf_counter())
+        host_s = {"input": 0.0, "wait": 0.0}  # since the last log line
         deadline = last_log[1] + 60.0 * loop_cfg.max_minutes if loop_cfg.max_minutes else None
         try:
             batch = None
@@ -238,6 +252,7 @@ def train(
                 if deadline is not None and _all_agree(time.perf_counter() >= deadline):
                     print(f"stopping at step {step}: LoopConfig.max_minutes reached")
                 elif step < loop_cfg.num_steps:
+                    t0 = time.perf_counter()
                     try:  # fetch the next batch while the device runs this step
                         batch = sharding.shard_batch(next(train_iter), mesh)
                     except StopIteration:
@@ -245,14 +260,22 @@ def train(
                             f"train_iter ran out after step {step} of {loop_cfg.num_steps}",
                             stacklevel=2,
                         )
+                    host_s["input"] += time.perf_counter() - t0
                 last = batch is None
+                t0 = time.perf_counter()
                 streak = _host_int(state.nonfinite_streak)  # waits for this step
+                host_s["wait"] += time.perf_counter() - t0
                 if step % loop_cfg.log_every == 0 or last or streak:
                     now = time.perf_counter()
-                    rate = (step - last_log[0]) / max(now - last_log[1], 1e-9)
-                    last_log = (step, now)
+                    steps = max(step - last_log[0], 1)
+                    timing = {
+                        "steps_per_sec": (step - last_log[0]) / max(now - last_log[1], 1e-9),
+                        "input_ms": 1e3 * host_s["input"] / steps,
+                        "wait_ms": 1e3 * host_s["wait"] / steps,
+                    }
+                    last_log, host_s = (step, now), {"input": 0.0, "wait": 0.0}
                     final = metrics_log.without_empty(metrics_log.to_host(metrics))
-                    record = writer.write(step, {**final, "steps_per_sec": rate})
+                    record = writer.write(step, {**final, **timing})
                     progress.update(step, record["loss"])
                 else:
                     progress.update(step)

@@ -102,7 +102,7 @@ class _HeldOut:
         self.cfg, self.tokenizer = cfg, tokenizer
 
     def __call__(self):
-        loader_cfg = dataclasses.replace(self.cfg.loader, num_epochs=1, seed=0)
+        loader_cfg = dataclasses.replace(self.cfg.loader, num_epochs=1, seed=0, workers=0)
         loader = Loader(self.cfg.data, "val", loader_cfg, self.tokenizer)
         for _, batch in zip(range(self.cfg.eval_batches), loader, strict=False):
             yield batch
