@@ -25,6 +25,7 @@ from envs_mjx.control import ee_action
 from envs_mjx.env import RESET_DATA
 from envs_mjx.tasks import base
 from envs_mjx.tasks import playtable as pt
+from vla3d_jax.eval.rollout import batched_reset_task
 from vla3d_jax.testing import assert_lowers
 
 T = len(pt.PLAYTABLE_TASKS)
@@ -45,7 +46,7 @@ def _env():
         traces["step"] += 1  # runs only while tracing
         return jax.vmap(env.step)(state, action)
 
-    reset = jax.jit(jax.vmap(env.reset_task))
+    reset = batched_reset_task(env)  # what the evaluators compile
     act = jax.jit(jax.vmap(expert.act))
     init = jax.jit(jax.vmap(expert.init))
     return env, reset, jax.jit(step), act, init, traces

@@ -21,6 +21,7 @@ from mujoco import mjx
 import envs_mjx
 from envs_mjx import registry
 from envs_mjx.tasks import rlbench, rlbench_expert
+from vla3d_jax.eval.rollout import batched_reset_task
 from vla3d_jax.testing import assert_lowers
 
 PER_TASK = 2  # worlds per task in the shared batch
@@ -41,7 +42,7 @@ def _env():
         traces["step"] += 1  # runs only while tracing
         return jax.vmap(env.step)(state, action)
 
-    reset = jax.jit(jax.vmap(env.reset_task))
+    reset = batched_reset_task(env)  # what the evaluators compile
     return env, reset, jax.jit(step), traces
 
 

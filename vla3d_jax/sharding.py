@@ -115,13 +115,15 @@ def shard_params(params: Any, shardings: Any) -> Any:
     return jax.device_put(params, shardings)
 
 
-def quick_compile_options(mesh: Mesh, quick: bool = True) -> dict[str, Any] | None:
-    """XLA compiler options for a program on `mesh` that runs once or a few times: with `quick`
-    and on CPU, LLVM's backend optimisation is turned off (else None: the defaults). That takes
-    40-50% off a model's compile there; results agree to float rounding (parameter
-    initialisation is bit-identical) and the program runs about 2x slower, which a single run
-    (initialisation) or a short debug run does not notice."""
-    on_cpu = mesh.devices.flat[0].platform == "cpu"
+def quick_compile_options(mesh: Mesh | None = None, quick: bool = True) -> dict[str, Any] | None:
+    """XLA compiler options for a program on `mesh` (None: the default backend) that runs once
+    or a few times: with `quick` and on CPU, LLVM's backend optimisation is turned off (else
+    None: the defaults). That takes 40-50% off a model's compile there and about a third off an
+    MJX reset's; results agree to float rounding (parameter initialisation is bit-identical)
+    and the program runs about 2x slower (an MJX reset up to 9x), which a single run
+    (initialisation, a batch of resets) or a short debug run does not notice."""
+    platform = jax.default_backend() if mesh is None else mesh.devices.flat[0].platform
+    on_cpu = platform == "cpu"
     return {"xla_backend_optimization_level": 0} if quick and on_cpu else None
 
 

@@ -51,6 +51,7 @@ from envs_mjx.control import euler_to_mat, rotation_error
 from envs_mjx.env import Env, MjxEnv, Obs, State, split_keys, tree_where
 from envs_mjx.tasks.base import SceneTaskEnv
 from envs_mjx.trivial import PointReach
+from vla3d_jax.sharding import quick_compile_options
 
 MODES = ("dense", "keyframe")
 ACTION_SIZE = 7  # xyz (m), extrinsic XYZ Euler angles (rad), gripper opening in [0, 1]
@@ -178,8 +179,9 @@ def batch_renderer(env: Env) -> Callable[[State], Obs] | None:
 @functools.cache
 def batched_reset_task(env: Env) -> Callable[[jax.Array, jax.Array], State]:
     """`jit(vmap(env.reset_task))`, one per env object, so that every evaluator of that env in a
-    process shares its compiled resets. (keys [B], task ids [B]) -> batched states."""
-    return jax.jit(jax.vmap(env.reset_task))
+    process shares its compiled resets. (keys [B], task ids [B]) -> batched states. It runs once
+    per batch of episodes, so on CPU it compiles quickly (`sharding.quick_compile_options`)."""
+    return jax.jit(jax.vmap(env.reset_task), compiler_options=quick_compile_options())
 
 
 def default_instruction_index(state: State) -> jax.Array:
