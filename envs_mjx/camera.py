@@ -19,9 +19,10 @@ elsewhere), tested to agree (identical segmentation):
   under `jax.vmap` the cond becomes a select that computes every geom. On CPU, `render_batch`
   (one world after another) is about 4x faster than vmapping `render`, and over 10x faster than
   "mjx" on the test scene.
-* "flat": the same tests with the loop over geoms unrolled and nothing culled, whole views at
-  once: on a GPU XLA fuses them into one kernel per view that keeps the nearest hit in registers,
-  where the scan reads and writes the running result once per geom.
+* "flat": the same tests with nothing culled, whole views at once: per geom type, every pixel
+  against all its geoms as one elementwise [pixels, geoms] program reduced to the nearest hit
+  (one variadic `lax.reduce`), which XLA fuses into one kernel on a GPU, where the scan reads
+  and writes the running result once per geom; normals only for each pixel's nearest geom.
 * "mjx": `mjx.ray` vmapped over pixels, the reference. It cannot say which mesh triangle it hit,
   so meshes are shaded as if they faced the camera.
 
@@ -85,8 +86,8 @@ class CameraConfig:
     jitter_rot_deg: float = 2.0  # sample_jitter: max rotation per axis (rotation vector), degrees
     hide_unsupported: bool = False  # hide visible cylinders etc. instead of raising
     # "auto": "fused" on CPU, "flat" on accelerators; "fused": our per-geom tests over culled
-    # image tiles (a scan over geoms); "flat": the same tests unrolled over every geom, whole
-    # views at once (one kernel on a GPU); "mjx": mjx.ray per pixel
+    # image tiles (a scan over geoms); "flat": the same tests of every geom of a type at once,
+    # whole views at once, reduced to the nearest hit (fuses on a GPU); "mjx": mjx.ray per pixel
     backend: str = "auto"
     tile: int = 16  # side of the square pixel tiles geoms are culled against; 0: whole views
 

@@ -63,56 +63,98 @@ def _quadratic(a, b, c):
     return jnp.where(ok & (x0 >= 0), x0, jnp.where(ok & (x1 >= 0), x1, jnp.inf))
 
 
-def _hit_primitive(kind: int, size: jax.Array, p: jax.Array, v: list[jax.Array]):
-    """Ray against one primitive in its own frame: origin `p: [3]`, directions v = 3 x [N].
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
-    Returns (distance [N], local normal: 3 arrays broadcastable to [N]). Same surfaces as
-    mjx.ray's tests (a plane only from its front, within its size when that is > 0)."""
-    vv = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
-    vp = v[0] * p[0] + v[1] * p[1] + v[2] * p[2]
-    at = lambda t: [p[i] + t * v[i] for i in range(3)]  # noqa: E731 - local hit point
+
+def _to_frame(rot, x):
+    """Components of rot^T x: a vector `x` (3 arrays) in the frame of rotations `rot: [..., 3, 3]`;
+    the result broadcasts the two."""
+    return [sum(rot[..., j, i] * x[j] for j in range(3)) for i in range(3)]
+
+
+def _from_frame(rot, x):
+    """Components of rot x: a vector `x` (3 arrays) from the frame of `rot: [..., 3, 3]`."""
+    return [sum(rot[..., i, j] * x[j] for j in range(3)) for i in range(3)]
+
+
+def _box_slabs(size, p, v):
+    """Per axis, the distances at which rays enter and leave a box's pair of faces on that axis,
+    then the last entry and the first exit."""
+    inv = [1.0 / jnp.where(jnp.abs(x) < TINY, TINY, x) for x in v]
+    lo = [(-size[i] - p[i]) * inv[i] for i in range(3)]
+    hi = [(size[i] - p[i]) * inv[i] for i in range(3)]
+    t_in = [jnp.minimum(a, b) for a, b in zip(lo, hi, strict=True)]
+    t_out = [jnp.maximum(a, b) for a, b in zip(lo, hi, strict=True)]
+    near = jnp.maximum(jnp.maximum(t_in[0], t_in[1]), t_in[2])
+    far = jnp.minimum(jnp.minimum(t_out[0], t_out[1]), t_out[2])
+    return t_in, t_out, near, far
+
+
+def _first_max(x: list) -> list:
+    """Which of 3 arrays is the largest (the first of equals), as 3 boolean arrays."""
+    first = (x[0] >= x[1]) & (x[0] >= x[2])
+    second = ~first & (x[1] >= x[2])
+    return [first, second, ~first & ~second]
+
+
+def _hit_primitive(kind: int, size, p, v) -> jax.Array:
+    """Distance (inf on a miss) along rays to primitives of one type, each in its own frame.
+
+    `size`, the ray origins `p` and directions `v` are 3 arrays each (x, y, z components) that
+    broadcast together: scalars of one geom against [N] pixels, or [G] rows of G geoms against
+    [N, G] directions. Same surfaces as mjx.ray's tests (a plane only from its front, within its
+    size when that is > 0)."""
+    vv, vp = _dot(v, v), _dot(v, p)
     if kind == _G.mjGEOM_PLANE:
         t = -p[2] / jnp.minimum(v[2], -TINY)
-        q = at(t)
         ok = (v[2] <= -mujoco.mjMINVAL) & (t >= 0)
-        ok &= ((size[0] <= 0) | (jnp.abs(q[0]) <= size[0])) & (
-            (size[1] <= 0) | (jnp.abs(q[1]) <= size[1])
-        )
-        return jnp.where(ok, t, jnp.inf), [0.0, 0.0, 1.0]
+        for i in range(2):
+            ok &= (size[i] <= 0) | (jnp.abs(p[i] + t * v[i]) <= size[i])
+        return jnp.where(ok, t, jnp.inf)
     if kind == _G.mjGEOM_SPHERE:
-        t = _quadratic(vv, vp, p @ p - size[0] ** 2)
-        return t, at(t)
+        return _quadratic(vv, vp, _dot(p, p) - size[0] ** 2)
     if kind == _G.mjGEOM_ELLIPSOID:
-        s = 1.0 / size**2
-        a = s[0] * v[0] * v[0] + s[1] * v[1] * v[1] + s[2] * v[2] * v[2]
-        b = s[0] * v[0] * p[0] + s[1] * v[1] * p[1] + s[2] * v[2] * p[2]
-        t = _quadratic(a, b, (s * p) @ p - 1.0)
-        return t, [q * si for q, si in zip(at(t), s, strict=True)]
+        s = [1.0 / x**2 for x in size]
+        sv, sp = ([si * x for si, x in zip(s, y, strict=True)] for y in (v, p))
+        return _quadratic(_dot(sv, v), _dot(sv, p), _dot(sp, p) - 1.0)
     if kind == _G.mjGEOM_CAPSULE:
         radius, half = size[0], size[1]
         a = jnp.maximum(v[0] * v[0] + v[1] * v[1], TINY)
         t = _quadratic(a, v[0] * p[0] + v[1] * p[1], p[0] ** 2 + p[1] ** 2 - radius**2)
         t = jnp.where(jnp.abs(p[2] + t * v[2]) <= half, t, jnp.inf)
         for side in (1.0, -1.0):  # the cap spheres, each only beyond its end of the axis
-            c = p - jnp.array([0.0, 0.0, side * half])
-            t_cap = _quadratic(vv, vp - side * half * v[2], c @ c - radius**2)
+            c = [p[0], p[1], p[2] - side * half]
+            t_cap = _quadratic(vv, vp - side * half * v[2], _dot(c, c) - radius**2)
             t = jnp.where((side * (p[2] + t_cap * v[2]) >= half) & (t_cap < t), t_cap, t)
-        q = at(t)
-        return t, [q[0], q[1], q[2] - jnp.clip(q[2], -half, half)]
+        return t
     if kind == _G.mjGEOM_BOX:
-        inv = [1.0 / jnp.where(jnp.abs(x) < TINY, TINY, x) for x in v]
-        lo = [(-size[i] - p[i]) * inv[i] for i in range(3)]
-        hi = [(size[i] - p[i]) * inv[i] for i in range(3)]
-        t_in = [jnp.minimum(a, b) for a, b in zip(lo, hi, strict=True)]
-        t_out = [jnp.maximum(a, b) for a, b in zip(lo, hi, strict=True)]
-        near = jnp.maximum(jnp.maximum(t_in[0], t_in[1]), t_in[2])
-        far = jnp.minimum(jnp.minimum(t_out[0], t_out[1]), t_out[2])
+        _, _, near, far = _box_slabs(size, p, v)
         t = jnp.where(near >= 0, near, far)  # from inside a box, its far face
-        t = jnp.where((near <= far) & (far >= 0), t, jnp.inf)
+        return jnp.where((near <= far) & (far >= 0), t, jnp.inf)
+    raise ValueError(f"no fused ray test for geom type {kind}")
+
+
+def _primitive_normal(kind: int, size, p, v, t) -> list:
+    """Local (geom-frame, unnormalised) normal where rays (as in `_hit_primitive`) meet the
+    surface at distance `t`: 3 arrays, broadcast."""
+    q = [p[i] + t * v[i] for i in range(3)]  # the local hit point
+    if kind == _G.mjGEOM_PLANE:
+        return [0.0, 0.0, 1.0]
+    if kind == _G.mjGEOM_SPHERE:
+        return q
+    if kind == _G.mjGEOM_ELLIPSOID:
+        return [qi * (1.0 / si**2) for qi, si in zip(q, size, strict=True)]
+    if kind == _G.mjGEOM_CAPSULE:
+        return [q[0], q[1], q[2] - jnp.clip(q[2], -size[1], size[1])]
+    if kind == _G.mjGEOM_BOX:
         # The face hit is the slab entered last (or, from inside, left first); render turns
-        # normals towards the camera, so the sign does not matter here.
-        face = [jnp.where(near >= 0, t_in[i] == near, t_out[i] == far) for i in range(3)]
-        return t, [jnp.where(face[i], 1.0, 0.0) for i in range(3)]
+        # normals towards the camera, so the sign does not matter here. Found by comparing the
+        # slabs with each other, not for equality with `near`: after XLA's rewrites that
+        # equality failed for whole faces in the flat caster (under jit of vmap, on CPU).
+        t_in, t_out, near, _ = _box_slabs(size, p, v)
+        last_in, first_out = _first_max(t_in), _first_max([-t for t in t_out])
+        return [jnp.where(near >= 0, a, b) * 1.0 for a, b in zip(last_in, first_out, strict=True)]
     raise ValueError(f"no fused ray test for geom type {kind}")
 
 
@@ -190,14 +232,15 @@ def _hit(kind: int, pnt, vec_c, carry, x):
     """Carry (distance, geom id, world normal) after testing the rays against one geom `x`."""
     (dist, geom, normal), (g, rot_g, pos_g, size_g) = carry, x[:4]
     p = rot_g.T @ (pnt - pos_g)  # the ray origin in the geom frame
-    v = [sum(rot_g[j, i] * vec_c[j] for j in range(3)) for i in range(3)]
+    v = _to_frame(rot_g, vec_c)
     if kind == _G.mjGEOM_MESH:
         t, local = _hit_mesh(x[4], p, v)
     else:
-        t, local = _hit_primitive(kind, size_g, p, v)
+        p, size_g = [p[0], p[1], p[2]], [size_g[0], size_g[1], size_g[2]]
+        t = _hit_primitive(kind, size_g, p, v)
+        local = _primitive_normal(kind, size_g, p, v, t)
     take = t < dist
-    world = [sum(rot_g[i, j] * local[j] for j in range(3)) for i in range(3)]
-    normal = [jnp.where(take, w, n) for w, n in zip(world, normal, strict=True)]
+    normal = [jnp.where(take, w, n) for w, n in zip(_from_frame(rot_g, local), normal, strict=True)]
     return jnp.where(take, t, dist), jnp.where(take, g, geom), normal
 
 
@@ -226,17 +269,53 @@ def _cast_fused(camera: "Camera", m: mjx.Model, d: mjx.Data, pnt, rot, vec, boun
     return dist, geom, jnp.stack(normal)
 
 
+def _nearest(a, b):
+    """The nearer of two (distance, geom id) hits; at equal distance the lower id."""
+    take = (b[0] < a[0]) | ((b[0] == a[0]) & (b[1] < a[1]))
+    return jnp.where(take, b[0], a[0]), jnp.where(take, b[1], a[1])
+
+
 def _cast_flat(camera: "Camera", m: mjx.Model, d: mjx.Data, pnt, rot, vec, bounds):
-    """The fused caster's tests with the loop over geoms unrolled and nothing culled: every pixel
-    tests every visible geom in one elementwise program, which XLA fuses into one kernel that
-    keeps the running nearest hit in registers (on a GPU the scan's per-geom passes over memory
-    are what cost, not the arithmetic)."""
+    """The fused caster's tests of every pixel against every visible geom, nothing culled, in
+    shapes that XLA fuses on a GPU. Per geom type, the rays against all its geoms are one
+    elementwise [P, G] program that a single variadic `lax.reduce` over the geoms turns into the
+    nearest hit per pixel, so the [P, G] values need never be stored. The normal is then worked
+    out for each pixel's nearest geom only. Meshes are tested geom by geom as in `_cast_fused`.
+
+    Ties go to the geom earlier in `_geom_groups` order (by type, then id), as in `_cast_fused`:
+    the types are combined in that order taking strictly nearer hits, and meshes come last."""
     del rot, bounds
     vec_c = [vec[0], vec[1], vec[2]]
-    carry = _empty(vec)
+    dist, geom, _ = _empty(vec)
+    kinds, meshes = [], []
     for kind, _, xs in _geom_groups(camera, m, d):
+        if kind == _G.mjGEOM_MESH:
+            meshes.append(xs)
+            continue
+        kinds.append(kind)
+        ids, rot_g, pos_g, size_g = (jnp.asarray(x) for x in xs)  # [G], [G, 3, 3], [G, 3] x 2
+        p = _to_frame(rot_g, [pnt[j] - pos_g[:, j] for j in range(3)])  # 3 x [G]
+        v = _to_frame(rot_g, [x[:, None] for x in vec_c])  # 3 x [P, G]
+        t = _hit_primitive(kind, list(size_g.T), p, v)
+        t = jnp.broadcast_to(t, v[0].shape)
+        init = (jnp.array(jnp.inf, t.dtype), jnp.array(np.iinfo(np.int32).max, jnp.int32))
+        near = jax.lax.reduce((t, jnp.broadcast_to(ids, t.shape)), init, _nearest, (1,))
+        take = near[0] < dist  # only strictly nearer: ties stay with the earlier type
+        dist, geom = jnp.where(take, near[0], dist), jnp.where(take, near[1], geom)
+    # The nearest geom's normal, from its type's test redone on that geom at the hit distance.
+    g = jnp.maximum(geom, 0)
+    rot_g, pos_g, size_g = d.geom_xmat[g], d.geom_xpos[g], m.geom_size[g]  # [P, 3, 3], [P, 3] x 2
+    hit_kind = jnp.where(geom < 0, -1, jnp.asarray(camera.geom_type)[g])
+    p = _to_frame(rot_g, [pnt[j] - pos_g[:, j] for j in range(3)])
+    v = _to_frame(rot_g, vec_c)
+    local = [jnp.zeros_like(dist)] * 3
+    for kind in kinds:
+        n = _primitive_normal(kind, list(size_g.T), p, v, dist)
+        local = [jnp.where(hit_kind == kind, a, b) for a, b in zip(n, local, strict=True)]
+    carry = dist, geom, _from_frame(rot_g, local)
+    for xs in meshes:
         for i in range(len(xs[0])):
-            carry = _hit(kind, pnt, vec_c, carry, tuple(x[i] for x in xs))
+            carry = _hit(_G.mjGEOM_MESH, pnt, vec_c, carry, tuple(x[i] for x in xs))
     dist, geom, normal = carry
     return dist, geom, jnp.stack(normal)
 

@@ -401,6 +401,64 @@ def test_backends_and_tiles_agree(scene, batch):
     assert outs[0]["seg"].shape == (4, 3, 24, 40) and (outs[0]["seg"] > 0).mean() > 0.8
 
 
+# Coincident twins of two types: a ray meets each pair at exactly the same distance.
+TWINS = """
+<mujoco>
+  <worldbody>
+    <geom name="floor" type="plane" size=".3 .3 .01"/>
+    <geom name="box_a" type="box" size=".05 .04 .05" pos="-.1 0 .05" euler="0 0 20"/>
+    <geom name="box_b" type="box" size=".05 .04 .05" pos="-.1 0 .05" euler="0 0 20"/>
+    <geom name="ball_a" type="sphere" size=".05" pos=".1 0 .05"/>
+    <geom name="ball_b" type="sphere" size=".05" pos=".1 0 .05"/>
+    <camera name="top" pos="0 -.6 .5" xyaxes="1 0 0 0 .64 .77" fovy="60"/>
+  </worldbody>
+</mujoco>
+"""
+
+
+def cast_views(camera: cam.Camera, mx: mjx.Model, data: mjx.Data, backend: str):
+    """A caster's (distance [B, V, P], geom id, normal [B, V, 3, P]) over whole views, through
+    jit of vmap over the worlds of `data` as `render_batch` runs it."""
+    from envs_mjx import raycast
+
+    def one(d):
+        c2w = geo.cam2world_from_mujoco(d.cam_xpos[camera.cam_ids], d.cam_xmat[camera.cam_ids])
+        outs = []
+        for v in range(camera.num_views):
+            pnt, rot = c2w[v, :3, 3], c2w[v, :3, :3]
+            vec = rot @ camera.tile_directions[v, 0]
+            bounds = camera.tile_bounds[v, 0]
+            outs.append(raycast.CASTERS[backend](camera, mx, d, pnt, rot, vec, bounds))
+        return jax.tree.map(lambda *x: jnp.stack(x), *outs)
+
+    return jax.tree.map(np.asarray, jax.jit(jax.vmap(one))(data))
+
+
+def test_flat_caster_matches_fused(scene, batch):
+    """The flat caster's distances, geom ids and normals are the fused caster's: on the test
+    scene (meshes and misses included), and where coincident twins tie (the lower id wins)."""
+    m, mx, _, _ = scene
+    _, data, _ = batch
+    twins = mujoco.MjModel.from_xml_string(TWINS)
+    d = mujoco.MjData(twins)
+    mujoco.mj_forward(twins, d)
+    twin_data = jax.tree.map(lambda x: x[None], mjx.put_data(twins, d, impl="jax"))
+    cases = ((m, mx, data, VIEWS), (twins, mjx.put_model(twins, impl="jax"), twin_data, ("top",)))
+    for model, mxm, dat, views in cases:
+        camera = cam.CameraConfig(cameras=views, height=48, width=48, tile=0).create(model)
+        (dist, geom, normal), want = (cast_views(camera, mxm, dat, b) for b in ("flat", "fused"))
+        np.testing.assert_array_equal(geom, want[1])
+        hit = geom >= 0
+        assert 0.05 < hit.mean() < 0.99  # hits and misses
+        assert np.isinf(dist[~hit]).all() and (normal.transpose(0, 1, 3, 2)[~hit] == 0).all()
+        np.testing.assert_allclose(dist[hit], want[0][hit], rtol=1e-4, atol=1e-4)
+        unit = [x.transpose(0, 1, 3, 2)[hit] for x in (normal, want[2])]
+        unit = [x / np.linalg.norm(x, axis=-1, keepdims=True) for x in unit]
+        assert np.sum(unit[0] * unit[1], axis=-1).min() > 0.999
+    seen = set(np.unique(geom)) - {-1}
+    assert seen == {twins.geom(n).id for n in ("floor", "box_a", "ball_a")}, seen
+
+
 def test_lowers_for_tpu(scene, batch):
     _, mx, camera, _ = scene
     _, data, _ = batch
