@@ -40,7 +40,7 @@ EvalFn = Callable[[nnx.GraphDef, TrainState], Mapping[str, float]]
 
 
 # Host timings on each metrics line (see `train`): they differ between otherwise equal runs.
-TIMING_KEYS = ("steps_per_sec", "input_ms", "wait_ms")
+TIMING_KEYS = ("steps_per_sec", "step_ms", "input_ms", "wait_ms")
 
 
 class NonFiniteError(FloatingPointError):
@@ -55,7 +55,9 @@ class LoopConfig:
     checkpoint_every: int = 1000  # save every this many steps (and at the last step)
     keep: int = 3  # checkpoints kept on disk (the most recent ones)
     max_nonfinite: int = 10  # stop with NonFiniteError after this many non-finite steps in a row
-    max_minutes: float = 0.0  # also stop (evaluate, checkpoint) after this much training; 0: none
+    # Also stop (evaluate, checkpoint) after this many minutes of training, counted from the end of
+    # the first step (its compilation excluded); 0: no limit.
+    max_minutes: float = 0.0
     seed: int = 0  # base key of the run: model init and every step's rng derive from it
     progress: bool = True  # show a tqdm progress bar (process 0)
     tensorboard: bool = True  # write TensorBoard event files beside metrics.jsonl
@@ -171,11 +173,12 @@ def train(
     run ends there (with a warning), checkpointed as if it were the last step. A `train_iter`
     with a `close()` method (a `Loader` with worker processes) is closed when training ends.
 
-    Besides the step's metrics, each log line has `steps_per_sec` and two host timings, means
-    over the steps since the last line: `input_ms`, the time to take the next batch from
-    `train_iter` and place it on the devices (spent while the device runs the step), and
+    Besides the step's metrics, each log line has `steps_per_sec` and three host timings, means
+    over the steps since the last line: `step_ms`, the time spent in the call that queues the
+    jitted step (near zero unless dispatch blocks), `input_ms`, the time to take the next batch
+    from `train_iter` and place it on the devices (spent while the device runs the step), and
     `wait_ms`, the time then left waiting for the step to finish. A loop whose `wait_ms` is
-    near zero is held back by its input, not by the device.
+    near zero is held back by the host (input or dispatch), not by the device.
     """
     _check_iterator(train_iter)
     workdir = Path(workdir).absolute()
@@ -235,8 +238,8 @@ def train(
         final: dict[str, float] = {}
         data_state = train_iter.get_state()
         last_log = (step, time.perf_counter())
-        host_s = {"input": 0.0, "wait": 0.0}  # since the last log line
-        deadline = last_log[1] + 60.0 * loop_cfg.max_minutes if loop_cfg.max_minutes else None
+        host_s = dict.fromkeys(("step", "input", "wait"), 0.0)  # since the last log line
+        deadline = None  # set when the first step returns: compiling it is not training
         try:
             batch = None
             if step < loop_cfg.num_steps:
@@ -245,7 +248,11 @@ def train(
                 except StopIteration:
                     raise ValueError(f"train_iter yielded no batch (at step {step})") from None
             while batch is not None:
+                t0 = time.perf_counter()
                 state, metrics = train_step(state, batch, rng)
+                host_s["step"] += time.perf_counter() - t0
+                if deadline is None and loop_cfg.max_minutes:
+                    deadline = time.perf_counter() + 60.0 * loop_cfg.max_minutes
                 step += 1
                 data_state = train_iter.get_state()  # matches `state`: the next batch is unread
                 batch = None
@@ -270,10 +277,9 @@ def train(
                     steps = max(step - last_log[0], 1)
                     timing = {
                         "steps_per_sec": (step - last_log[0]) / max(now - last_log[1], 1e-9),
-                        "input_ms": 1e3 * host_s["input"] / steps,
-                        "wait_ms": 1e3 * host_s["wait"] / steps,
+                        **{f"{k}_ms": 1e3 * v / steps for k, v in host_s.items()},
                     }
-                    last_log, host_s = (step, now), {"input": 0.0, "wait": 0.0}
+                    last_log, host_s = (step, now), dict.fromkeys(host_s, 0.0)
                     final = metrics_log.without_empty(metrics_log.to_host(metrics))
                     record = writer.write(step, {**final, **timing})
                     progress.update(step, record["loss"])
