@@ -6,7 +6,8 @@
 #     bash benchmarks/accelerator_jobs.sh [OUT] [JOB ...]     # default OUT: runs/accelerator
 #
 # With JOB names only those run (in the order below). Done and recorded since the script was
-# written: bench diffusion, the PyTorch UNet, the 1000-chain expert timing, bench infer voxel.
+# written: bench diffusion, the PyTorch UNet, the 1000-chain expert timing, bench infer voxel,
+# the loader workers (17 steps/s with 8), the 1000-chain evaluation with the small model.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:-runs/accelerator}
@@ -24,23 +25,23 @@ job() {  # job NAME SECONDS COMMAND...
   echo "== $name: exit $?, $((SECONDS - t0)) s" | tee -a "$OUT/jobs.txt"
 }
 
-job generate_calvin 300 python -m experiments.generate_data --config generate_calvin \
-  --out data/calvin --episodes 512 --episodes-per-shard 128 --resume
-# The pretraining loader alone (batch 32, no goal fields), read threads only vs worker processes.
-job loader_threads 120 python -m experiments.bench data --data data/calvin --loader-batches 100 \
-  --loader.batch-size 32 --loader.no-goal-fields --json "$OUT/loader_threads.json"
-job loader_workers 120 python -m experiments.bench data --data data/calvin --loader-batches 100 \
-  --loader.batch-size 32 --loader.no-goal-fields --loader.workers 8 --json "$OUT/loader_workers.json"
-# metrics.jsonl logs input_ms and wait_ms: whether the input or the device holds the loop back.
+# The rewritten flat caster (one reduction over geoms per type) against the tiled fused caster.
+job render_flat 240 python -m experiments.bench env --batch-sizes 1024 4096 --parts render \
+  --no-gl --camera-backend flat --json "$OUT/render_flat.json"
+job render_fused 240 python -m experiments.bench env --batch-sizes 4096 --parts render \
+  --no-gl --camera-backend fused --json "$OUT/render_fused.json"
+# 512 episodes were over-fitted within 2k steps (held-out loss rising after): four times as many.
+# A run cut by its limit resumes with the shards it finished.
+job generate_calvin 900 python -m experiments.generate_data --config generate_calvin \
+  --out data/calvin --episodes 2048 --episodes-per-shard 256 --resume
+# metrics.jsonl logs step_ms, input_ms and wait_ms: what holds the loop back.
 job pretrain_small 900 python -m experiments.pretrain --config pretrain_small \
   --workdir runs/pretrain_small --overwrite --sampler voxel --loader.workers 8 \
-  --loop.max-minutes 13.5 --optimizer.total-steps 8000 --loop.num-steps 8000
+  --loop.max-minutes 10 --optimizer.total-steps 10000 --loop.num-steps 10000
 job offline_3d 200 python -m experiments.evaluate --suite offline \
   --checkpoint runs/pretrain_small --out "$OUT/offline_3d"
-# The small model as the policy, timed over the full protocols (it is trained on CALVIN-like
-# data only, so the RLBench-like columns measure the engine, not a trained skill).
-job calvin_model_1000 420 python -m experiments.evaluate --suite calvin --policy checkpoint \
-  --checkpoint runs/pretrain_small --chains 1000 --out "$OUT/calvin_model_1000"
+# The small model as the policy over the RLBench-like suite (it is trained on CALVIN-like data
+# only, so the columns measure the engine's time, not a trained skill).
 job rlbench_model 420 python -m experiments.evaluate --suite rlbench --policy checkpoint \
   --checkpoint runs/pretrain_small --out "$OUT/rlbench_model"
 job train_b128 180 python -m experiments.bench train --batch-size 128 \
