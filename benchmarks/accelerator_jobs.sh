@@ -30,6 +30,10 @@ job render_flat 240 python -m experiments.bench env --batch-sizes 1024 4096 --pa
   --no-gl --camera-backend flat --json "$OUT/render_flat.json"
 job render_fused 240 python -m experiments.bench env --batch-sizes 4096 --parts render \
   --no-gl --camera-backend fused --json "$OUT/render_fused.json"
+# The rollout engine's env-steps/s: 1000 CALVIN-like chains of the scripted expert, the
+# protocol's budgets, rendering both views every step (the expert re-plans every step).
+job rollout_expert 420 python -m experiments.bench rollout --batch-sizes 1000 --length 5 \
+  --steps 360 --repeats 1 --json "$OUT/rollout_expert.json"
 # 512 episodes were over-fitted within 2k steps (held-out loss rising after): four times as many.
 # A run cut by its limit resumes with the shards it finished.
 job generate_calvin 900 python -m experiments.generate_data --config generate_calvin \

@@ -8,6 +8,7 @@
     python -m experiments.bench train --json train.json    # small preset on a GPU, debug on CPU
     python -m experiments.bench infer --json infer.json    # action latency (batch 1), throughput
     python -m experiments.bench diffusion --json diffusion.json  # train images/s, DDIM latency
+    python -m experiments.bench rollout --batch-sizes 1000 --json rollout.json  # env-steps/s
 
 `env`: the full playtable (or rlbench) scene. For each batch size it times the jit compile, raw
 physics steps/s (`mjx.step`), control steps/s (IK + physics substeps) with and without rendering,
@@ -342,6 +343,7 @@ def bench_data(cfg: DataBench) -> dict[str, Any]:
 
 from vla3d_jax.bench_diffusion import DiffusionBench, bench_diffusion  # noqa: E402
 from vla3d_jax.bench_model import InferBench, TrainBench, bench_infer, bench_train  # noqa: E402
+from vla3d_jax.bench_rollout import RolloutBench, bench_rollout  # noqa: E402
 
 _BENCHMARKS = {
     "env": (EnvBench, bench_env),
@@ -349,6 +351,7 @@ _BENCHMARKS = {
     "train": (TrainBench, bench_train),
     "infer": (InferBench, bench_infer),
     "diffusion": (DiffusionBench, bench_diffusion),
+    "rollout": (RolloutBench, bench_rollout),
 }
 
 
