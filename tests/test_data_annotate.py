@@ -211,8 +211,11 @@ def test_record_round_trip(tmp_path, episode, annotation):
     np.testing.assert_allclose(frame["depth"][finite], episode.depth[0][finite], atol=5e-4)
     cloud = second["goal"]["goal_cloud"]
     np.testing.assert_allclose(cloud["xyz"], annotation.points[-1], atol=1e-3)
-    with pytest.raises(shards.ShardError, match="not a vla3d-jax sample record"):
-        shards.decode_sample(b"garbage", "file x record 3")
+    raw = list(shards.read_records(tmp_path / entry["file"]))
+    assert [shards.decode_meta(r) for r in raw] == [d["meta"] for d in back]
+    for decode in (shards.decode_sample, shards.decode_meta):
+        with pytest.raises(shards.ShardError, match="file x record 3: not a vla3d-jax sample"):
+            decode(b"garbage", "file x record 3")
 
 
 def test_depth_beyond_uint16_millimetres_is_an_error():

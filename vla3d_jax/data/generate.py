@@ -155,7 +155,7 @@ def _batch(
 def _corpus(out: Path, files: list[str]):
     for name in files:
         for rec in shards.read_records(out / name):
-            meta = shards.decode_sample(rec, name)["meta"]
+            meta = shards.decode_meta(rec, name)
             yield meta["prompt"]
             yield meta["answer"]
 

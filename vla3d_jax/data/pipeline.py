@@ -20,7 +20,6 @@ from typing import Any
 
 import grain
 import jax
-import msgpack
 import numpy as np
 from jax.sharding import Mesh
 
@@ -208,13 +207,9 @@ class _FamilyFilter(grain.transforms.Filter):
         self.families = families
 
     def filter(self, record: bytes) -> bool:
-        # Only the meta is read (plain msgpack, images left encoded): decoding every record
-        # a filter drops would cost more than decoding the ones it keeps.
-        try:
-            family = json.loads(msgpack.unpackb(record, raw=False)["meta"])["family"]
-        except Exception:  # noqa: BLE001 - decode_sample raises the error naming the record
-            family = shards.decode_sample(record)["meta"]["family"]
-        return family in self.families
+        # Only the meta is read: decoding every record a filter drops would cost more than
+        # decoding the ones it keeps.
+        return shards.decode_meta(record)["family"] in self.families
 
 
 def make_dataset(

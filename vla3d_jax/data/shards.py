@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import cv2
+import msgpack
 import numpy as np
 from array_record.python.array_record_module import ArrayRecordReader, ArrayRecordWriter
 from flax import serialization
@@ -142,6 +143,24 @@ def _decode_frame(raw: Mapping[str, Any], what: str) -> dict[str, np.ndarray]:
     }
 
 
+def _check_version(meta: Mapping[str, Any], where: str) -> None:
+    if meta.get("version") != RECORD_VERSION:
+        raise ShardError(
+            f"{where}: record version {meta.get('version')}, expected {RECORD_VERSION}"
+        )
+
+
+def decode_meta(data: bytes, where: str = "record") -> dict[str, Any]:
+    """A record's meta alone (prompt, answer, family, ...), its images left encoded: for
+    passes that need only the text, where decoding every PNG would cost most of the time."""
+    try:
+        meta = json.loads(msgpack.unpackb(data, raw=False)["meta"])
+    except Exception as err:  # noqa: BLE001 - re-raised naming the record
+        raise ShardError(f"{where}: not a vla3d-jax sample record ({err})") from err
+    _check_version(meta, where)
+    return meta
+
+
 def decode_sample(data: bytes, where: str = "record") -> dict[str, Any]:
     """Record bytes -> {"meta": dict, "scenes": [frame dicts], "goal": dict | None}."""
     try:
@@ -149,10 +168,7 @@ def decode_sample(data: bytes, where: str = "record") -> dict[str, Any]:
         meta = json.loads(raw["meta"])
     except Exception as err:  # noqa: BLE001 - re-raised naming the record
         raise ShardError(f"{where}: not a vla3d-jax sample record ({err})") from err
-    if meta.get("version") != RECORD_VERSION:
-        raise ShardError(
-            f"{where}: record version {meta.get('version')}, expected {RECORD_VERSION}"
-        )
+    _check_version(meta, where)
     scenes = [
         _decode_frame(raw["scenes"][str(i)], f"{where} scene {i}")
         for i in range(len(raw["scenes"]))
