@@ -261,6 +261,22 @@ def test_train_step_traces_once_and_lowers_for_tpu(mesh):
     assert_lowers(eval_step, state, _batch(mesh, 0), jax.random.key(2))
 
 
+def test_flat_and_train_state_calls_run_one_program(mesh):
+    _, _, state, step = _setup(mesh, tiny_optimizer_config())
+    leaves = step.leaves(jax.tree.map(jnp.copy, state))  # `state` itself is donated below
+    assert len(leaves) == len(jax.tree.leaves(state))
+    for i in range(3):
+        state, metrics = step(state, _batch(mesh, i), jax.random.key(1))
+        leaves, flat_metrics = step.flat(leaves, _batch(mesh, i), jax.random.key(1))
+        assert _host(metrics) == _host(flat_metrics)
+    for a, b in zip(jax.tree.leaves(state), leaves, strict=True):
+        assert a.sharding == b.sharding
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert int(leaves[step.index.step]) == 3 and int(leaves[step.index.nonfinite_streak]) == 0
+    assert step.flat._cache_size() == 1
+    jax.tree.map(np.testing.assert_array_equal, _host(step.state(leaves)), _host(state))
+
+
 def test_bad_loss_fn_outputs_are_named(mesh):
     def vector_loss(model, batch, rng):
         return jnp.mean((model(batch["x"]) - batch["y"]) ** 2, axis=0), {}

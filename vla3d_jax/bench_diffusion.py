@@ -156,12 +156,13 @@ def bench_train_part(part: str, cfg: DiffusionBench, mcfgs: dict) -> dict[str, A
     )  # fmt: skip
     batch = sharding.shard_batch(batch, mesh)
     rng = jax.random.key(cfg.seed + 1)
-    compiled, compile_s = _compile(step, state, batch, rng)
+    leaves = step.leaves(state)  # the flat program, as the training loop calls it
+    compiled, compile_s = _compile(step.flat, leaves, batch, rng)
     flops = counted_flops(compiled)
 
     def call():
-        nonlocal state
-        state, metrics = compiled(state, batch, rng)
+        nonlocal leaves
+        leaves, metrics = compiled(leaves, batch, rng)
         return metrics
 
     times = _timed(call, cfg.warmup, cfg.steps)

@@ -269,7 +269,7 @@ def _t5_batch(t5: t5_lib.T5Config, rng: jax.Array, batch: int, enc_len: int, dec
 class TrainProgram:
     """A jitted train step and what it runs on, as `bench_train` times it."""
 
-    step: Callable  # jit of train_step(state, batch, rng) -> (state, metrics); state donated
+    step: step_lib.TrainStep  # the jitted train step (state donated)
     state: state_lib.TrainState  # on the mesh
     batch: dict[str, jax.Array]  # the fixed batch, sharded over the mesh
     rng: jax.Array  # base key of the steps
@@ -317,14 +317,15 @@ def bench_train(cfg: TrainBench) -> dict[str, Any]:
     t0 = time.perf_counter()
     prog = train_program(cfg)
     print(f"model, optimiser state and batch built in {time.perf_counter() - t0:.1f} s", flush=True)
-    compiled, compile_s = _compile(prog.step, prog.state, prog.batch, prog.rng)
+    # The flat program, as the training loop calls it (see `TrainStep`).
+    leaves = prog.step.leaves(prog.state)
+    compiled, compile_s = _compile(prog.step.flat, leaves, prog.batch, prog.rng)
     print(f"train step compiled in {compile_s:.1f} s", flush=True)
     flops = counted_flops(compiled)
-    state = prog.state
 
     def call():
-        nonlocal state
-        state, metrics = compiled(state, prog.batch, prog.rng)
+        nonlocal leaves
+        leaves, metrics = compiled(leaves, prog.batch, prog.rng)
         return metrics
 
     step_s = _timed(call, cfg.warmup, cfg.steps)
@@ -340,8 +341,10 @@ def bench_train(cfg: TrainBench) -> dict[str, Any]:
         "benchmark": "train",
         "config": dataclasses.asdict(cfg),
         "hardware": hardware(),
-        "params": t5_lib.num_params(state.params),
-        "t5_params": t5_lib.num_params(state.params["t5"] if cfg.part == "vla" else state.params),
+        "params": t5_lib.num_params(prog.state.params),  # shapes only (its arrays are donated)
+        "t5_params": t5_lib.num_params(
+            prog.state.params["t5"] if cfg.part == "vla" else prog.state.params
+        ),
         "tokens_per_step": prog.tokens,
         "tokens_counted": "prompt + scene (S*Q) + answer positions, padding included",
         "compile_s": compile_s,

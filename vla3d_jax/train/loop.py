@@ -222,6 +222,15 @@ def train(
             if init_params is not None:
                 state = state.replace(params=init_params(state.params))
         step = _host_int(state.step)
+        # The loop holds the state as its leaves (`TrainStep.flat`); `state_now()` rebuilds
+        # the TrainState for what needs one (saving, evaluating).
+        leaves = train_step.leaves(state)
+        del state
+        at = train_step.index
+
+        def state_now() -> TrainState:
+            return train_step.state(leaves)
+
         writer = cleanup.enter_context(
             metrics_log.MetricsWriter(workdir, start_step=step, tensorboard=loop_cfg.tensorboard)
         )
@@ -233,7 +242,10 @@ def train(
             cleanup.callback(train_iter.close)
 
         def save(force: bool) -> None:
-            checkpoints.save(state, rng=rng, assets=user_assets, data_state=data_state, force=force)
+            if force or checkpoints.should_save(step):
+                checkpoints.save(
+                    state_now(), rng=rng, assets=user_assets, data_state=data_state, force=force
+                )
 
         final: dict[str, float] = {}
         data_state = train_iter.get_state()
@@ -249,7 +261,7 @@ def train(
                     raise ValueError(f"train_iter yielded no batch (at step {step})") from None
             while batch is not None:
                 t0 = time.perf_counter()
-                state, metrics = train_step(state, batch, rng)
+                leaves, metrics = train_step.flat(leaves, batch, rng)
                 host_s["step"] += time.perf_counter() - t0
                 if deadline is None and loop_cfg.max_minutes:
                     deadline = time.perf_counter() + 60.0 * loop_cfg.max_minutes
@@ -270,7 +282,7 @@ def train(
                     host_s["input"] += time.perf_counter() - t0
                 last = batch is None
                 t0 = time.perf_counter()
-                streak = _host_int(state.nonfinite_streak)  # waits for this step
+                streak = _host_int(leaves[at.nonfinite_streak])  # waits for this step
                 host_s["wait"] += time.perf_counter() - t0
                 if step % loop_cfg.log_every == 0 or last or streak:
                     now = time.perf_counter()
@@ -294,12 +306,12 @@ def train(
                     )
                 eval_due = loop_cfg.eval_every and step % loop_cfg.eval_every == 0
                 if eval_fn is not None and (eval_due or last):
-                    results = dict(eval_fn(graphdef, state))
+                    results = dict(eval_fn(graphdef, state_now()))
                     writer.write(step, results, prefix="eval/")
                     final |= {f"eval/{k}": float(v) for k, v in results.items()}
                 save(force=last)
         except KeyboardInterrupt:
-            if not any(x.is_deleted() for x in jax.tree.leaves(state)):
+            if not any(x.is_deleted() for x in leaves):
                 save(force=True)  # the Checkpointer's close waits for it to be written
             raise
     return final

@@ -1,10 +1,10 @@
 """Generic train and eval steps: a stage supplies `loss_fn(model, batch, rng) -> (loss, metrics)`.
 
 The steps are pure functions of pytrees (`nnx.merge` inside, the graphdef closed over), meant for
-plain `jax.jit` with the state donated (`jit_train_step`). A step whose loss or trainable
-gradients are not finite leaves the parameters, model variables and optimiser state exactly as
-they were; it still advances `step` (a fresh rng and the next batch follow) and the non-finite
-counters, and reports `nonfinite = 1`.
+`jax.jit` with the state donated (`jit_train_step`, over the state's leaves). A step whose loss
+or trainable gradients are not finite leaves the parameters, model variables and optimiser state
+exactly as they were; it still advances `step` (a fresh rng and the next batch follow) and the
+non-finite counters, and reports `nonfinite = 1`.
 """
 
 from collections.abc import Callable, Mapping
@@ -136,23 +136,72 @@ def make_eval_step(
     return eval_step
 
 
+class TrainStep:
+    """A jitted train step (`jit_train_step`), callable two ways on one compiled program.
+
+    `step(state, batch, rng) -> (state, metrics)` takes and returns a `TrainState`.
+    `step.flat(leaves, batch, rng) -> (leaves, metrics)` takes and returns the state's leaves
+    (`step.leaves(state)`, `step.state(leaves)`), for loops that call it every step: jit
+    flattens and rebuilds a TrainState's nnx containers in Python on every call, one
+    `nnx.Variable` per leaf, which for the small model (734 leaves) costs more than the
+    dispatch itself. `step.index` is the state with each leaf replaced by its position in
+    `leaves` (e.g. `leaves[step.index.nonfinite_streak]`).
+    """
+
+    def __init__(
+        self,
+        train_step: Callable[[TrainState, Batch, jax.Array], tuple[TrainState, Metrics]],
+        state_shardings: TrainState,
+        mesh: Mesh,
+        quick_compile: bool = False,
+    ):
+        shardings, self.treedef = jax.tree.flatten(state_shardings)
+        self.index: TrainState = self.treedef.unflatten(list(range(len(shardings))))
+
+        def flat_step(leaves, batch, rng):
+            state, metrics = train_step(self.treedef.unflatten(leaves), batch, rng)
+            out, treedef = jax.tree.flatten(state)
+            if treedef != self.treedef:
+                raise ValueError(
+                    f"the train step returned a state of another structure: {treedef}, "
+                    f"expected {self.treedef}"
+                )
+            return out, metrics
+
+        replicated = NamedSharding(mesh, P())
+        self.flat = jax.jit(
+            flat_step,
+            in_shardings=(shardings, sharding.batch_sharding(mesh), replicated),
+            out_shardings=(shardings, replicated),
+            donate_argnums=(0,),
+            compiler_options=sharding.quick_compile_options(mesh, quick_compile),
+        )
+
+    def leaves(self, state: TrainState) -> list[Any]:
+        return self.treedef.flatten_up_to(state)
+
+    def state(self, leaves: list[Any]) -> TrainState:
+        return self.treedef.unflatten(leaves)
+
+    def __call__(self, state: TrainState, batch: Batch, rng: jax.Array):
+        leaves, metrics = self.flat(self.leaves(state), batch, rng)
+        return self.state(leaves), metrics
+
+    def trace(self, state: TrainState, batch: Batch, rng: jax.Array):
+        """`jax.jit`'s trace of the flat program (for lowering to other platforms)."""
+        return self.flat.trace(self.leaves(state), batch, rng)
+
+
 def jit_train_step(
     train_step: Callable[[TrainState, Batch, jax.Array], tuple[TrainState, Metrics]],
     state_shardings: TrainState,
     mesh: Mesh,
     quick_compile: bool = False,
-) -> Callable[[TrainState, Batch, jax.Array], tuple[TrainState, Metrics]]:
-    """`jax.jit` of a train step: state donated and kept on its shardings, batch on the
-    mesh's batch sharding, rng and metrics replicated. `quick_compile`: compile with
-    `sharding.quick_compile_options` (for short runs on CPU)."""
-    replicated = NamedSharding(mesh, P())
-    return jax.jit(
-        train_step,
-        in_shardings=(state_shardings, sharding.batch_sharding(mesh), replicated),
-        out_shardings=(state_shardings, replicated),
-        donate_argnums=(0,),
-        compiler_options=sharding.quick_compile_options(mesh, quick_compile),
-    )
+) -> TrainStep:
+    """`jax.jit` of a train step (see `TrainStep`): state donated and kept on its shardings,
+    batch on the mesh's batch sharding, rng and metrics replicated. `quick_compile`: compile
+    with `sharding.quick_compile_options` (for short runs on CPU)."""
+    return TrainStep(train_step, state_shardings, mesh, quick_compile)
 
 
 def jit_eval_step(
