@@ -22,6 +22,7 @@ import pytest
 from mujoco import mjx
 
 from envs_mjx import camera as cam
+from envs_mjx import raycast
 from vla3d_jax import geometry as geo
 from vla3d_jax.testing import assert_lowers
 
@@ -419,7 +420,6 @@ TWINS = """
 def cast_views(camera: cam.Camera, mx: mjx.Model, data: mjx.Data, backend: str):
     """A caster's (distance [B, V, P], geom id, normal [B, V, 3, P]) over whole views, through
     jit of vmap over the worlds of `data` as `render_batch` runs it."""
-    from envs_mjx import raycast
 
     def one(d):
         c2w = geo.cam2world_from_mujoco(d.cam_xpos[camera.cam_ids], d.cam_xmat[camera.cam_ids])
@@ -434,9 +434,12 @@ def cast_views(camera: cam.Camera, mx: mjx.Model, data: mjx.Data, backend: str):
     return jax.tree.map(np.asarray, jax.jit(jax.vmap(one))(data))
 
 
-def test_flat_caster_matches_fused(scene, batch):
-    """The flat caster's distances, geom ids and normals are the fused caster's: on the test
-    scene (meshes and misses included), and where coincident twins tie (the lower id wins)."""
+@pytest.mark.parametrize("geoms_leading", [False, True])
+def test_flat_caster_matches_fused(scene, batch, geoms_leading, monkeypatch):
+    """The flat caster's distances, geom ids and normals are the fused caster's, with the geoms
+    on either axis of its tests: on the test scene (meshes and misses included), and where
+    coincident twins tie (the lower id wins)."""
+    monkeypatch.setattr(raycast, "FLAT_GEOMS_LEADING", geoms_leading)
     m, mx, _, _ = scene
     _, data, _ = batch
     twins = mujoco.MjModel.from_xml_string(TWINS)
