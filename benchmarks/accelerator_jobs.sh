@@ -7,7 +7,10 @@
 #
 # With JOB names only those run (in the order below). Done and recorded since the script was
 # written: bench diffusion, the PyTorch UNet, the 1000-chain expert timing, bench infer voxel,
-# the loader workers (17 steps/s with 8), the 1000-chain evaluation with the small model.
+# the loader workers (17 steps/s with 8), the 1000-chain evaluation with the small model, the
+# rewritten flat caster (76k frames/s), bench rollout (20.6k env-steps/s), the RLBench-like
+# suite with the small model (212 s). The dataset is not kept between sessions: the pretraining
+# jobs need generate_calvin in the same session (about 8 minutes on one H100).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:-runs/accelerator}
@@ -25,28 +28,28 @@ job() {  # job NAME SECONDS COMMAND...
   echo "== $name: exit $?, $((SECONDS - t0)) s" | tee -a "$OUT/jobs.txt"
 }
 
-# The rewritten flat caster (one reduction over geoms per type) against the tiled fused caster.
-job render_flat 240 python -m experiments.bench env --batch-sizes 1024 4096 --parts render \
-  --no-gl --camera-backend flat --json "$OUT/render_flat.json"
-job render_fused 240 python -m experiments.bench env --batch-sizes 4096 --parts render \
-  --no-gl --camera-backend fused --json "$OUT/render_fused.json"
-# The rollout engine's env-steps/s: 1000 CALVIN-like chains of the scripted expert, the
-# protocol's budgets, rendering both views every step (the expert re-plans every step).
-job rollout_expert 420 python -m experiments.bench rollout --batch-sizes 1000 --length 5 \
-  --steps 360 --repeats 1 --json "$OUT/rollout_expert.json"
-# 512 episodes were over-fitted within 2k steps (held-out loss rising after): four times as many.
-# A run cut by its limit resumes with the shards it finished.
-job generate_calvin 900 python -m experiments.generate_data --config generate_calvin \
+# The flat caster with the geoms of its tests on the minor axis (default) and on the leading one.
+job render_minor 120 python -m experiments.bench env --batch-sizes 1024 4096 --parts render \
+  --no-gl --camera-backend flat --json "$OUT/render_flat_minor.json"
+job render_leading 120 python -m experiments.bench env --batch-sizes 1024 4096 --parts render \
+  --no-gl --camera-backend flat --flat-geoms-leading --json "$OUT/render_flat_leading.json"
+# 2,048 episodes: the 4-minute run on them was not over-fitted. A run cut by its limit resumes
+# with the shards it finished.
+job generate_calvin 620 python -m experiments.generate_data --config generate_calvin \
   --out data/calvin --episodes 2048 --episodes-per-shard 256 --resume
-# metrics.jsonl logs step_ms, input_ms and wait_ms: what holds the loop back.
-job pretrain_small 900 python -m experiments.pretrain --config pretrain_small \
+# The learning run of the backbone issue: at most 15 minutes; size --loop.max-minutes (and the
+# schedule's steps, about 25 per second now that the loop calls the step over flat leaves) to
+# what the session has left. metrics.jsonl logs step_ms, input_ms and wait_ms.
+job pretrain_small 1000 python -m experiments.pretrain --config pretrain_small \
   --workdir runs/pretrain_small --overwrite --sampler voxel --loader.workers 8 \
-  --loop.max-minutes 10 --optimizer.total-steps 10000 --loop.num-steps 10000
+  --loop.max-minutes 12 --optimizer.total-steps 18000 --loop.num-steps 18000
 job offline_3d 200 python -m experiments.evaluate --suite offline \
   --checkpoint runs/pretrain_small --out "$OUT/offline_3d"
-# The small model as the policy over the RLBench-like suite (it is trained on CALVIN-like data
-# only, so the columns measure the engine's time, not a trained skill).
-job rlbench_model 420 python -m experiments.evaluate --suite rlbench --policy checkpoint \
-  --checkpoint runs/pretrain_small --out "$OUT/rlbench_model"
+# The 2D-only switch trained the same way (the issue's comparison on localization).
+job pretrain_small_2d 1000 python -m experiments.pretrain --config pretrain_small_2d \
+  --workdir runs/pretrain_small_2d --overwrite --sampler voxel --loader.workers 8 \
+  --loop.max-minutes 12 --optimizer.total-steps 18000 --loop.num-steps 18000
+job offline_2d 200 python -m experiments.evaluate --suite offline \
+  --checkpoint runs/pretrain_small_2d --out "$OUT/offline_2d"
 job train_b128 180 python -m experiments.bench train --batch-size 128 \
   --json "$OUT/train_b128.json"
