@@ -68,15 +68,10 @@ def _evaluator(cfg: RolloutBench, chains: int):
 
 def _call(ev, indices: np.ndarray) -> tuple[float, dict[str, Any]]:
     """One rollout of chains `indices` from fresh initial states; (seconds, outputs)."""
-    from vla3d_jax.eval.calvin import sample_chains
-
-    state, syms, keys = ev.initial_states(indices)
-    chains = jnp.asarray(
-        sample_chains(ev.env.tasks, syms, indices, ev.config.seed, ev.config.length)
-    )
+    state, chains, keys = ev.chain_inputs(indices)
     jax.block_until_ready(state)
     t0 = time.perf_counter()
-    out = ev.engine.run(None, state, chains, keys, jnp.bool_(False))
+    out = ev.engine.run(None, state, jnp.asarray(chains), keys, jnp.bool_(False))
     out = jax.device_get({k: out[k] for k in ("steps", "renders", "completed")})
     return time.perf_counter() - t0, out
 

@@ -157,11 +157,18 @@ class CalvinEval:
         syms = [{k: int(v[n]) for k, v in sym.items()} for n in range(len(indices))]
         return state, syms, policy_keys
 
-    def run_chunk(self, params: Any, indices: np.ndarray, chunk_number: int) -> dict[str, Any]:
-        """Chains `indices` (one chunk) from reset to the end; per-chain host arrays."""
+    def chain_inputs(self, indices: np.ndarray):
+        """(batched reset states, the chains' task ids [N, length] on the host, policy keys)
+        of chains `indices`: what `engine.run` takes besides the parameters."""
         cfg = self.config
         state, syms, policy_keys = self.initial_states(indices)
         chains = sample_chains(self.env.tasks, syms, indices, cfg.seed, cfg.length)
+        return state, chains, policy_keys
+
+    def run_chunk(self, params: Any, indices: np.ndarray, chunk_number: int) -> dict[str, Any]:
+        """Chains `indices` (one chunk) from reset to the end; per-chain host arrays."""
+        cfg = self.config
+        state, chains, policy_keys = self.chain_inputs(indices)
         record = jnp.bool_(chunk_number == 0 and self.engine.frames(cfg.length) > 0)
         out = self.engine.run(params, state, jnp.asarray(chains), policy_keys, record)
         if chunk_number == 0 and "frames" in out:
