@@ -91,6 +91,29 @@ def test_train_two_then_resume_to_four_equals_four_straight(tmp_path, mesh):
     assert assets["train_loop"]["num_steps"] == 4 and assets["optimizer"]["peak_lr"] == 1e-2
 
 
+def test_prefetched_and_inline_batches_train_alike(tmp_path, mesh):
+    final = _train(tmp_path / "ahead", mesh, 5, prefetch=3)
+    assert _train(tmp_path / "inline", mesh, 5, prefetch=0) == final
+    _assert_trees_equal(_params(tmp_path / "ahead"), _params(tmp_path / "inline"))
+    assert _train_records(tmp_path / "ahead") == _train_records(tmp_path / "inline")
+    # The checkpoint's data state is the one after the last batch trained on, not after the
+    # batches the thread had taken ahead.
+    ckpt = checkpoint.Checkpointer(tmp_path / "ahead" / loop.CHECKPOINT_DIR)
+    assert ckpt.all_steps() == [2, 4, 5]
+
+
+def test_an_iterator_error_in_the_prefetch_thread_reaches_the_loop(tmp_path, mesh):
+    class Broken(ArrayIterator):
+        def __next__(self):
+            if self.index == 3:
+                raise OSError("train-00007.array_record: unreadable")
+            return super().__next__()
+
+    with pytest.raises(OSError, match="train-00007.array_record: unreadable"):
+        _train(tmp_path, mesh, 6, it=Broken())
+    assert checkpoint.Checkpointer(tmp_path / loop.CHECKPOINT_DIR).all_steps() == [2]
+
+
 def test_resume_with_a_grain_iterator(tmp_path, mesh):
     source = ArrayIterator()
     rows = [
@@ -256,8 +279,10 @@ def test_loop_config_errors():
 def test_time_limit_stops_with_a_checkpoint_and_resume_continues(tmp_path, mesh):
     """A run past max_minutes stops after the step in flight, saved as a last step; a resumed
     run without the limit continues to num_steps."""
-    _train(tmp_path, mesh, 6, max_minutes=1e-9)
+    it = ArrayIterator()
+    _train(tmp_path, mesh, 6, it=it, max_minutes=1e-9, prefetch=4)
     assert checkpoint.Checkpointer(tmp_path / loop.CHECKPOINT_DIR).latest_step() == 1
+    assert it.get_state() == {"index": 1}  # the batches taken ahead are given back
     _train(tmp_path, mesh, 3, resume=True)
     assert sorted(_train_records(tmp_path)) == [1, 2, 3]
 

@@ -32,6 +32,7 @@ from vla3d_jax.train import checkpoint as ckpt_lib
 from vla3d_jax.train import metrics_log
 from vla3d_jax.train import step as step_lib
 from vla3d_jax.train.optimizer import Optimizer
+from vla3d_jax.train.prefetch import Prefetcher
 from vla3d_jax.train.state import ModelFn, TrainState, abstract_state, state_shardings
 
 CHECKPOINT_DIR = "checkpoints"
@@ -64,11 +65,16 @@ class LoopConfig:
     # CPU only: compile the train and eval steps without LLVM's backend optimisation (about 40%
     # less compile time, steps about 2x slower): for debug runs of up to a few hundred steps.
     quick_compile: bool = False
+    # Batches a background thread keeps ready on the devices ahead of the step (taking them from
+    # the iterator and copying them over while the loop dispatches); 0: taken between steps.
+    prefetch: int = 2
 
     def __post_init__(self):
         for field in ("num_steps", "log_every", "checkpoint_every", "keep", "max_nonfinite"):
             if getattr(self, field) < 1:
                 raise ValueError(f"LoopConfig.{field} must be >= 1, got {getattr(self, field)}")
+        if self.prefetch < 0:
+            raise ValueError(f"LoopConfig.prefetch must be >= 0, got {self.prefetch}")
         if self.eval_every < 0:
             raise ValueError(f"LoopConfig.eval_every must be >= 0, got {self.eval_every}")
         if self.max_minutes < 0:
@@ -175,10 +181,11 @@ def train(
 
     Besides the step's metrics, each log line has `steps_per_sec` and three host timings, means
     over the steps since the last line: `step_ms`, the time spent in the call that queues the
-    jitted step (near zero unless dispatch blocks), `input_ms`, the time to take the next batch
-    from `train_iter` and place it on the devices (spent while the device runs the step), and
-    `wait_ms`, the time then left waiting for the step to finish. A loop whose `wait_ms` is
-    near zero is held back by the host (input or dispatch), not by the device.
+    jitted step (near zero unless dispatch blocks), `input_ms`, the time to get the next batch
+    on the devices (with `LoopConfig.prefetch`, only the wait for the background thread; spent
+    while the device runs the step), and `wait_ms`, the time then left waiting for the step to
+    finish. A loop whose `wait_ms` is near zero is held back by the host (input or dispatch),
+    not by the device.
     """
     _check_iterator(train_iter)
     workdir = Path(workdir).absolute()
@@ -240,6 +247,14 @@ def train(
         cleanup.callback(progress.close)
         if callable(getattr(train_iter, "close", None)):
             cleanup.callback(train_iter.close)
+        data_state = train_iter.get_state()
+        fetch = Prefetcher(train_iter, mesh, loop_cfg.prefetch, loop_cfg.num_steps - step)
+
+        def stop_fetching() -> None:  # before train_iter.close: the thread stops reading first
+            if fetch.close():  # it read ahead of the last step: rewind to where training ended
+                train_iter.set_state(data_state)
+
+        cleanup.callback(stop_fetching)
 
         def save(force: bool) -> None:
             if force or checkpoints.should_save(step):
@@ -248,7 +263,6 @@ def train(
                 )
 
         final: dict[str, float] = {}
-        data_state = train_iter.get_state()
         last_log = (step, time.perf_counter())
         host_s = dict.fromkeys(("step", "input", "wait"), 0.0)  # since the last log line
         deadline = None  # set when the first step returns: compiling it is not training
@@ -256,7 +270,7 @@ def train(
             batch = None
             if step < loop_cfg.num_steps:
                 try:
-                    batch = sharding.shard_batch(next(train_iter), mesh)
+                    batch, batch_data_state = fetch.next()
                 except StopIteration:
                     raise ValueError(f"train_iter yielded no batch (at step {step})") from None
             while batch is not None:
@@ -266,14 +280,14 @@ def train(
                 if deadline is None and loop_cfg.max_minutes:
                     deadline = time.perf_counter() + 60.0 * loop_cfg.max_minutes
                 step += 1
-                data_state = train_iter.get_state()  # matches `state`: the next batch is unread
+                data_state = batch_data_state  # matches the state: the next batch is unread
                 batch = None
                 if deadline is not None and _all_agree(time.perf_counter() >= deadline):
                     print(f"stopping at step {step}: LoopConfig.max_minutes reached")
                 elif step < loop_cfg.num_steps:
                     t0 = time.perf_counter()
-                    try:  # fetch the next batch while the device runs this step
-                        batch = sharding.shard_batch(next(train_iter), mesh)
+                    try:  # the next batch, while the device runs this step
+                        batch, batch_data_state = fetch.next()
                     except StopIteration:
                         warnings.warn(
                             f"train_iter ran out after step {step} of {loop_cfg.num_steps}",
