@@ -53,3 +53,8 @@ job offline_2d 200 python -m experiments.evaluate --suite offline \
   --checkpoint runs/pretrain_small_2d --out "$OUT/offline_2d"
 job train_b128 180 python -m experiments.bench train --batch-size 128 \
   --json "$OUT/train_b128.json"
+# The behaviour-cloning baseline rows of both suites (it records and trains on its own demos).
+job bc_calvin 420 python -m experiments.evaluate --suite calvin --policy bc --chains 1000 \
+  --bc.demos 512 --bc.steps 2000 --out "$OUT/bc_calvin"
+job bc_rlbench 420 python -m experiments.evaluate --suite rlbench --policy bc \
+  --bc.demos 512 --bc.steps 2000 --out "$OUT/bc_rlbench"
