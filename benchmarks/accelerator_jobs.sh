@@ -33,6 +33,13 @@ job render_minor 120 python -m experiments.bench env --batch-sizes 1024 4096 --p
   --no-gl --camera-backend flat --json "$OUT/render_flat_minor.json"
 job render_leading 120 python -m experiments.bench env --batch-sizes 1024 4096 --parts render \
   --no-gl --camera-backend flat --flat-geoms-leading --json "$OUT/render_flat_leading.json"
+# Batch-1 action latency (goal 20 ms; 26.3 measured, 25 of it the 64 decode steps, launch-bound),
+# then the same with XLA's command buffers (CUDA graphs) extended to while loops and conditionals.
+job infer_voxel 240 python -m experiments.bench infer --preset small --num-beams 1 \
+  --sampler voxel --json "$OUT/infer_voxel.json"
+job infer_voxel_graphs 240 env XLA_FLAGS=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL \
+  python -m experiments.bench infer --preset small --num-beams 1 --sampler voxel \
+  --json "$OUT/infer_voxel_graphs.json"
 # 2,048 episodes: the 4-minute run on them was not over-fitted. A run cut by its limit resumes
 # with the shards it finished.
 job generate_calvin 620 python -m experiments.generate_data --config generate_calvin \
