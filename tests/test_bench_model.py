@@ -41,8 +41,9 @@ def test_bench_train_smoke(capsys):
     for key in ("compile_s", "samples_per_s", "tokens_per_s", "flops_per_step", "flops_per_s",
                 "final_loss", "params", "t5_params"):  # fmt: skip
         assert _positive(r[key]), (key, r[key])
-    assert set(r["step_s"]) == {"mean_s", "p50_s"}
-    assert all(_positive(v) for v in r["step_s"].values())
+    assert set(r["step_s"]) == set(r["dispatch_s"]) == {"mean_s", "p50_s"}
+    assert all(_positive(v) for v in [*r["step_s"].values(), *r["dispatch_s"].values()])
+    assert r["dispatch_s"]["p50_s"] <= r["step_s"]["p50_s"]  # each call returns before it ends
     assert r["tokens_per_s"] == pytest.approx(r["tokens_per_step"]["total"] / r["step_s"]["mean_s"])
     assert r["t5_params"] < r["params"]  # the encoder and Q-Former come on top
     # The counted program holds the whole model: more than the T5's analytic matmuls.

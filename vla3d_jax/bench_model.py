@@ -323,12 +323,18 @@ def bench_train(cfg: TrainBench) -> dict[str, Any]:
     print(f"train step compiled in {compile_s:.1f} s", flush=True)
     flops = counted_flops(compiled)
 
+    dispatch = []  # seconds until each call returns, before its result is ready
+
     def call():
         nonlocal leaves
+        t0 = time.perf_counter()
         leaves, metrics = compiled(leaves, prog.batch, prog.rng)
+        dispatch.append(time.perf_counter() - t0)
         return metrics
 
     step_s = _timed(call, cfg.warmup, cfg.steps)
+    dispatch_s = {"mean_s": float(np.mean(dispatch[-cfg.steps :])),
+                  "p50_s": float(np.median(dispatch[-cfg.steps :]))}  # fmt: skip
     loss = float(call()["loss"])
     if not np.isfinite(loss):
         raise FloatingPointError(f"bench_train: the loss became {loss} (not finite)")
@@ -349,6 +355,9 @@ def bench_train(cfg: TrainBench) -> dict[str, Any]:
         "tokens_counted": "prompt + scene (S*Q) + answer positions, padding included",
         "compile_s": compile_s,
         "step_s": step_s,
+        # The host's part of a step: the call of the compiled step until it returns (what the
+        # training loop logs as step_ms); a step is host-bound when this is near step_s.
+        "dispatch_s": dispatch_s,
         "samples_per_s": b / seconds,
         "tokens_per_s": prog.tokens["total"] / seconds,
         "flops_per_step": flops,
@@ -374,6 +383,8 @@ def bench_train(cfg: TrainBench) -> dict[str, Any]:
                   f"{cfg.answer_len}) tokens"),
         ("compile s", f"{compile_s:.1f}"),
         ("step ms (mean / p50)", f"{seconds * 1e3:.2f} / {step_s['p50_s'] * 1e3:.2f}"),
+        ("host dispatch ms (mean / p50)",
+         f"{dispatch_s['mean_s'] * 1e3:.2f} / {dispatch_s['p50_s'] * 1e3:.2f}"),
         ("samples/s", f"{result['samples_per_s']:.1f}"),
         ("tokens/s (prompt+scene+answer)", f"{result['tokens_per_s']:.0f}"),
         ("GFLOP/step counted (XLA)", f"{flops / 1e9:.2f}"),
