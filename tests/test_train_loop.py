@@ -16,6 +16,7 @@ from vla3d_jax import sharding
 from vla3d_jax.train import checkpoint, loop, metrics_log
 from vla3d_jax.train import state as state_lib
 from vla3d_jax.train.optimizer import make_optimizer
+from vla3d_jax.train.prefetch import Prefetcher
 
 MODEL = TinyConfig()
 
@@ -112,6 +113,12 @@ def test_an_iterator_error_in_the_prefetch_thread_reaches_the_loop(tmp_path, mes
     with pytest.raises(OSError, match="train-00007.array_record: unreadable"):
         _train(tmp_path, mesh, 6, it=Broken())
     assert checkpoint.Checkpointer(tmp_path / loop.CHECKPOINT_DIR).all_steps() == [2]
+    fetch = Prefetcher(Broken(), mesh, depth=2, limit=6)
+    assert [fetch.next()[1] for _ in range(3)] == [{"index": i} for i in (1, 2, 3)]
+    for _ in range(2):  # the error stays: a second call does not wait for a stopped thread
+        with pytest.raises(OSError, match="unreadable"):
+            fetch.next()
+    assert not fetch.close()
 
 
 def test_resume_with_a_grain_iterator(tmp_path, mesh):

@@ -67,13 +67,14 @@ class Prefetcher:
         if not self._depth:
             if self._given >= self._limit:
                 raise StopIteration
+            item = _take(self._it, self._mesh)
             self._given += 1
-            return _take(self._it, self._mesh)
+            return item
         item = self._queue.get()
-        if item is _END:
-            self._queue.put(_END)  # later calls see the end too
-            raise StopIteration
-        if isinstance(item, BaseException):
+        if item is _END or isinstance(item, BaseException):
+            self._queue.put(item)  # the thread has stopped: later calls see the same
+            if item is _END:
+                raise StopIteration
             raise item
         self._given += 1
         return item
