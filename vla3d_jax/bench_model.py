@@ -333,8 +333,8 @@ def bench_train(cfg: TrainBench) -> dict[str, Any]:
         return metrics
 
     step_s = _timed(call, cfg.warmup, cfg.steps)
-    dispatch_s = {"mean_s": float(np.mean(dispatch[-cfg.steps :])),
-                  "p50_s": float(np.median(dispatch[-cfg.steps :]))}  # fmt: skip
+    timed = dispatch[-cfg.steps :]  # the calls `step_s` timed
+    dispatch_s = {"mean_s": float(np.mean(timed)), "p50_s": float(np.median(timed))}
     loss = float(call()["loss"])
     if not np.isfinite(loss):
         raise FloatingPointError(f"bench_train: the loss became {loss} (not finite)")

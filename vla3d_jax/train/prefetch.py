@@ -83,4 +83,4 @@ class Prefetcher:
         self._stop.set()
         if self._thread is not None:
             self._thread.join()
-        return self._depth > 0 and self._taken > self._given
+        return self._taken > self._given  # without a thread nothing is taken ahead
