@@ -46,8 +46,10 @@ def test_generates_a_dataset(first):
 
 
 def test_rerun_gives_the_same_bytes(first, tmp_path):
+    """Also with another number of annotation threads than the first run's default."""
     out, info = first
-    generate_data.main([*ARGS, "--out", str(tmp_path / "b")])
+    threads = 1 if gen.GenerateConfig().host_threads > 1 else 3
+    generate_data.main([*ARGS, "--out", str(tmp_path / "b"), "--host-threads", str(threads)])
     info2 = dataset_info(tmp_path / "b")
     assert _files(tmp_path / "b") == _files(out)
     assert info2["shards"] == info["shards"] and info2["statistics"] == info["statistics"]

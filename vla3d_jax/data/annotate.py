@@ -61,12 +61,17 @@ class Annotation:
         return self.points.shape[0] - 1
 
 
+# Episodes differ in length; their frames are padded to a multiple of this (repeating the last
+# frame, whose results are dropped) so that the jitted programs compile once per bucket, not
+# once per episode length.
+FRAME_BUCKET = 8
+
+
 @functools.partial(jax.jit, static_argnames=("num_points",))
-def _clouds(depth, K, c2w, rgb, seg, lo, hi, rng, num_points: int):
-    """Fused clouds and boxes of F frames; see `annotate`."""
+def _clouds(depth, K, c2w, rgb, seg, lo, hi, rngs, object_ids, num_points: int):
+    """Fused clouds and boxes of F frames, one FPS key per frame; see `annotate`."""
     cloud = fuse_views(depth, K, c2w, rgb=rgb, seg=seg)  # [F, V*H*W]
     inside = cloud.valid & jnp.all((cloud.points >= lo) & (cloud.points <= hi), axis=-1)
-    rngs = jax.random.split(rng, depth.shape[0])
     sub = jax.vmap(lambda p, v, r: farthest_point_sampling(p, v, num_points, r))(
         cloud.points, inside, rngs
     )
@@ -75,12 +80,13 @@ def _clouds(depth, K, c2w, rgb, seg, lo, hi, rng, num_points: int):
         idx = sub.indices.reshape(sub.indices.shape + (1,) * (x.ndim - 2))
         return jnp.take_along_axis(x, idx, axis=1)
 
-    return take(cloud.points), take(cloud.rgb), take(cloud.seg), sub.valid, inside, cloud
+    boxes = boxes_from_segmentation(cloud.points, inside, cloud.seg, object_ids)
+    return take(cloud.points), take(cloud.rgb), take(cloud.seg), sub.valid, boxes
 
 
-@jax.jit
-def _boxes(points, inside, seg, object_ids):
-    return boxes_from_segmentation(points, inside, seg, object_ids)
+def _pad_frames(x: np.ndarray, frames: int) -> np.ndarray:
+    """x [F, ...] -> [frames, ...], the last frame repeated."""
+    return np.concatenate([x, np.repeat(x[-1:], frames - x.shape[0], axis=0)])
 
 
 def keyframes(actions: np.ndarray, proprio: np.ndarray, cfg: AnnotateConfig, hz: float):
@@ -122,11 +128,17 @@ def annotate(ep: Episode, cfg: AnnotateConfig = AnnotateConfig(), seed: int = 0)
         missing = [o.name for o in ep.objects if o.segment_id < 0]
         raise ValueError(f"episode {ep.episode_id!r}: objects without a segment id: {missing}")
     lo, hi = np.asarray(cfg.bounds.lo, np.float32), np.asarray(cfg.bounds.hi, np.float32)
-    rng = jax.random.key(seed)
-    points, colors, seg, valid, inside, cloud = _clouds(
-        ep.depth, ep.intrinsics, ep.cam2world, ep.rgb, ep.seg, lo, hi, rng, cfg.num_points
+    frames = ep.num_frames
+    padded = -(-frames // FRAME_BUCKET) * FRAME_BUCKET
+    rngs = jax.random.split(jax.random.key(seed), frames)
+    rngs = jnp.concatenate([rngs, jnp.repeat(rngs[-1:], padded - frames, axis=0)])
+    views = [_pad_frames(x, padded) for x in (ep.depth, ep.intrinsics, ep.cam2world, ep.rgb)]
+    out = _clouds(
+        *views, _pad_frames(ep.seg, padded), lo, hi, rngs, jnp.asarray(object_ids), cfg.num_points
     )
-    boxes, present = _boxes(cloud.points, inside, cloud.seg, object_ids)
+    points, colors, seg, valid, (boxes, present) = jax.tree.map(
+        lambda x: np.asarray(x)[:frames], out
+    )
     keys = keyframes(ep.actions, ep.proprio, cfg, ep.control_hz)
     key_actions = np.concatenate([ep.proprio[keys, :6], ep.actions[keys, 6:7]], axis=-1)
     return Annotation(

@@ -9,9 +9,12 @@ bytes as an uninterrupted run.
 """
 
 import dataclasses
+import functools
 import json
+import os
 import shutil
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +48,8 @@ class GenerateConfig:
     tokenizer: TokenizerConfig = TokenizerConfig(hard_vocab_limit=False)
     resume: bool = False  # continue an interrupted run in `out`
     overwrite: bool = False  # delete `out` first
+    # Threads that annotate and encode a batch's episodes (any number gives the same bytes).
+    host_threads: int = min(8, os.cpu_count() or 1)
 
     def __post_init__(self):
         if self.episodes < 1 or self.episodes_per_shard < 1:
@@ -52,6 +57,8 @@ class GenerateConfig:
                 f"GenerateConfig.episodes and episodes_per_shard must be >= 1, got "
                 f"{self.episodes} and {self.episodes_per_shard}"
             )
+        if self.host_threads < 1:
+            raise ValueError(f"GenerateConfig.host_threads must be >= 1, got {self.host_threads}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(
                 f"GenerateConfig.val_fraction must be in [0, 1), got {self.val_fraction}"
@@ -67,7 +74,7 @@ def split_of(index: int, val_fraction: float) -> str:
 def _content_config(cfg: GenerateConfig) -> dict[str, Any]:
     """The fields that decide the data (not where it goes or how the run was started)."""
     d = dataclasses.asdict(cfg)
-    for k in ("out", "resume", "overwrite", "episodes"):
+    for k in ("out", "resume", "overwrite", "episodes", "host_threads"):
         d.pop(k)
     return json.loads(json.dumps(d))
 
@@ -110,6 +117,18 @@ def _span(cfg: GenerateConfig, b: int) -> list[int]:
     return [b * e, min((b + 1) * e, cfg.episodes)]
 
 
+def _episode_records(
+    cfg: GenerateConfig, annotator: Annotator, ep: Episode
+) -> tuple[str, list[bytes], list[str]]:
+    """Annotate one episode and encode its samples -> (split, records, their families)."""
+    index = int(ep.metadata["index"])
+    ann = annotate(ep, cfg.annotate, seed=(cfg.seed * 1_000_003 + index) % (1 << 31))
+    split = split_of(index, cfg.val_fraction)
+    samples = annotator.samples(ep, ann, cfg.seed)
+    records = [shards.encode_sample(ep, ann, s, split) for s in samples]
+    return split, records, [s.family for s in samples]
+
+
 def _batch(
     cfg: GenerateConfig, recorder: Recorder, annotator: Annotator, out: Path, b: int
 ) -> dict[str, Any]:
@@ -121,16 +140,18 @@ def _batch(
     tasks: dict[str, int] = {}
     families: dict[str, int] = {}
     kept: dict[str, list[Episode]] = {s: [] for s in SPLITS}
-    for ep in episodes:
-        index = int(ep.metadata["index"])
-        split = split_of(index, cfg.val_fraction)
-        ann = annotate(ep, cfg.annotate, seed=(cfg.seed * 1_000_003 + index) % (1 << 31))
-        for sample in annotator.samples(ep, ann, cfg.seed):
-            records[split].append(shards.encode_sample(ep, ann, sample, split))
-            record_families[split].append(sample.family)
-            families[sample.family] = families.get(sample.family, 0) + 1
-        tasks[ep.task] = tasks.get(ep.task, 0) + 1
-        kept[split].append(ep)
+    # Episodes are annotated and encoded by a thread pool (the PNG encoder and the jitted
+    # annotation release the GIL) and collected in index order, so the bytes do not depend on
+    # the number of threads.
+    work = functools.partial(_episode_records, cfg, annotator)
+    with ThreadPoolExecutor(cfg.host_threads) as pool:
+        for ep, (split, recs, fams) in zip(episodes, pool.map(work, episodes)):
+            records[split].extend(recs)
+            record_families[split].extend(fams)
+            for family in fams:
+                families[family] = families.get(family, 0) + 1
+            tasks[ep.task] = tasks.get(ep.task, 0) + 1
+            kept[split].append(ep)
     files = {}
     for split in SPLITS:
         if records[split]:
