@@ -145,7 +145,7 @@ def _batch(
     # the number of threads.
     work = functools.partial(_episode_records, cfg, annotator)
     with ThreadPoolExecutor(cfg.host_threads) as pool:
-        for ep, (split, recs, fams) in zip(episodes, pool.map(work, episodes)):
+        for ep, (split, recs, fams) in zip(episodes, pool.map(work, episodes), strict=True):
             records[split].extend(recs)
             record_families[split].extend(fams)
             for family in fams:
