@@ -174,10 +174,14 @@ def test_random_start_changes_the_sample_not_the_surface(views):
     b = forward(graphdef, state, inputs, jax.random.key(2))
     assert not np.allclose(a.points, b.points)
     assert surface_distance(np.asarray(a.points[0]), scene).max() < 1e-4
-    graphdef, state = split(CFG_VOXEL)  # the voxel sampler is deterministic
+    graphdef, state = split(CFG_VOXEL)  # the voxel sampler: a random grid offset per scene
     a = forward(graphdef, state, inputs, jax.random.key(1))
     b = forward(graphdef, state, inputs, jax.random.key(2))
-    np.testing.assert_array_equal(a.points, b.points)
+    assert not np.allclose(a.points, b.points)
+    assert surface_distance(np.asarray(a.points[0]), scene).max() < 1e-4
+    np.testing.assert_array_equal(
+        a.points, forward(graphdef, state, inputs, jax.random.key(1)).points
+    )
 
 
 # ------------------------------------------------------------------------- position encoding

@@ -55,10 +55,10 @@ def np_fps(points, valid, num_samples):
     return picks
 
 
-def np_voxel_representatives(points, valid, voxel_size):
+def np_voxel_representatives(points, valid, voxel_size, offset=0.0):
     """Per occupied voxel (lexicographic cell order): the valid point nearest the centroid, and
     that squared distance; plus every point's cell."""
-    cells = np.floor(points / np.float32(voxel_size)).astype(np.int64)
+    cells = np.floor((points - np.float32(offset)) / np.float32(voxel_size)).astype(np.int64)
     reps, dist = [], []
     for cell in np.unique(cells[valid], axis=0):
         members = np.flatnonzero(valid & np.all(cells == cell, axis=-1))
@@ -367,6 +367,27 @@ def test_voxel_downsample_one_point_per_occupied_voxel():
     assert int(few.count) == 16 and int(few.available) == len(reps) and few.valid.all()
     stride = reps[np.arange(16) * len(reps) // 16]
     np.testing.assert_array_equal(cells[np.asarray(few.indices)], cells[stride])
+
+
+def test_voxel_downsample_random_grid_offset():
+    rng = np.random.default_rng(11)
+    points = rng.uniform(-0.5, 0.5, (2, 400, 3)).astype(np.float32)
+    valid = rng.random((2, 400)) < 0.9
+    key = jax.random.key(3)
+    offset = np.asarray(jax.random.uniform(key, (2, 3), jnp.float32)) * np.float32(0.25)
+    assert (offset > 0).all() and (offset < 0.25).all()
+    sample = ps.voxel_downsample(points, valid, 0.25, 128, key)
+    for b in range(2):  # the voxels of the shifted grid, one valid point each
+        reps, _, cells = np_voxel_representatives(points[b], valid[b], 0.25, offset[b])
+        count = int(sample.count[b])
+        assert count == len(reps)
+        picked = np.asarray(sample.indices[b])
+        assert valid[b][picked].all()
+        np.testing.assert_array_equal(cells[picked[:count]], cells[reps])
+    plain = ps.voxel_downsample(points, valid, 0.25, 128)
+    assert not np.array_equal(plain.indices, sample.indices)
+    again = ps.voxel_downsample(points, valid, 0.25, 128, key)
+    np.testing.assert_array_equal(again.indices, sample.indices)
 
 
 def test_gather_points_follows_sample_indices():

@@ -85,11 +85,12 @@ def farthest_point_sampling(
 
 
 def _voxel_one(
-    points: jax.Array, valid: jax.Array, voxel_size: jax.Array, num_samples: int
+    points: jax.Array, valid: jax.Array, offset: jax.Array, voxel_size: jax.Array, num_samples: int
 ) -> Subsample:
-    """Voxel down-sampling of one cloud: points [N, 3], valid [N]."""
+    """Voxel down-sampling of one cloud: points [N, 3], valid [N], grid offset [3]."""
     n = points.shape[0]
-    cell = jnp.where(valid[:, None], jnp.floor(points / voxel_size), 0).astype(jnp.int32)
+    cell = jnp.floor((points - offset) / voxel_size)
+    cell = jnp.where(valid[:, None], cell, 0).astype(jnp.int32)
     # Sort by (valid first, then voxel): each occupied voxel becomes one contiguous run.
     order = jnp.lexsort((cell[:, 2], cell[:, 1], cell[:, 0], ~valid))
     key = jnp.concatenate([(~valid)[:, None].astype(jnp.int32), cell], axis=-1)[order]
@@ -114,14 +115,21 @@ def _voxel_one(
 
 @functools.partial(jax.jit, static_argnames=("num_samples",))
 def voxel_downsample(
-    points: ArrayLike, valid: ArrayLike, voxel_size: ArrayLike, num_samples: int
+    points: ArrayLike,
+    valid: ArrayLike,
+    voxel_size: ArrayLike,
+    num_samples: int,
+    rng: jax.Array | None = None,
 ) -> Subsample:
     """One point per occupied voxel of edge `voxel_size` (> 0), in `num_samples` fixed slots.
 
-    points: [..., N, 3], valid: [..., N]. Voxels form a world-aligned grid (cell = floor(p / size))
-    and are ordered lexicographically by cell. Each is represented by its valid point nearest the
-    voxel centroid. `available` counts occupied voxels: above `num_samples`, an even stride of
-    them is kept; below, the slots past `count` repeat real picks.
+    points: [..., N, 3], valid: [..., N]. Voxels form a world-aligned grid (cell =
+    floor((p - offset) / size)) and are ordered lexicographically by cell. Each is represented by
+    its valid point nearest the voxel centroid. `available` counts occupied voxels: above
+    `num_samples`, an even stride of them is kept; below, the slots past `count` repeat real
+    picks. The grid's offset is 0, or given `rng` uniformly random in [0, voxel_size) per axis
+    and cloud (training: another subset of the same surface each time); like farthest-point
+    sampling's random start, it never picks an invalid point.
     """
     points, valid = jnp.asarray(points, float), jnp.asarray(valid, bool)
     voxel_size = jnp.asarray(voxel_size, points.dtype)
@@ -130,8 +138,13 @@ def voxel_downsample(
     check_shape("voxel_size", voxel_size, (), batch=False)
     if num_samples < 1:
         raise ValueError(f"num_samples must be >= 1, got {num_samples}")
+    batch = valid.shape[:-1]
+    if rng is None:
+        offset = jnp.zeros(batch + (3,), points.dtype)
+    else:
+        offset = jax.random.uniform(rng, batch + (3,), points.dtype) * voxel_size
     voxel = functools.partial(_voxel_one, num_samples=num_samples)
-    return _vmap_leading(voxel, valid.ndim - 1, (0, 0, None))(points, valid, voxel_size)
+    return _vmap_leading(voxel, len(batch), (0, 0, 0, None))(points, valid, offset, voxel_size)
 
 
 @jax.jit

@@ -71,7 +71,8 @@ class Encoder3DConfig:
     crop_to_bounds: bool = False  # also drop lifted points outside `bounds`
     # How the lifted points are cut to num_points: "fps" (farthest-point sampling, a loop of
     # num_points sequential picks) or "voxel" (one point per occupied voxel of edge voxel_size
-    # metres, by a sort: no sequential loop, so far faster on every backend; deterministic).
+    # metres, by a sort: no sequential loop, so far faster on every backend; in training its grid
+    # is shifted by a random offset, in evaluation it is deterministic).
     sampler: str = "fps"
     voxel_size: float = 0.02
     dtype: str = "float32"  # compute dtype; parameters and geometry stay float32
@@ -324,8 +325,8 @@ class Encoder3D(nnx.Module):
         """rgb: [B, V, H, W, 3] uint8; depth: [B, V, H, W] metric z-depth (inf / 0: no return);
         intrinsics: [B, V, 3, 3]; cam2world: [B, V, 4, 4]. "2d" mode reads rgb only.
 
-        `rng` randomises the first farthest-point pick per scene (training); None starts at the
-        first valid point (deterministic). The voxel sampler takes no randomness.
+        `rng` randomises the first farthest-point pick per scene, or the voxel sampler's grid
+        offset (training); None is deterministic (the first valid point; a zero offset).
         """
         cfg = self.cfg
         if cfg.mode == "2d":
@@ -373,7 +374,7 @@ class Encoder3D(nnx.Module):
         if cfg.sampler == "fps":
             picks = farthest_point_sampling(cloud.points, valid, cfg.num_points, rng)
         else:
-            picks = voxel_downsample(cloud.points, valid, cfg.voxel_size, cfg.num_points)
+            picks = voxel_downsample(cloud.points, valid, cfg.voxel_size, cfg.num_points, rng)
         points = gather_points(cloud.points, picks.indices)  # [B, N, 3]
         feats = gather_points(feats, picks.indices)
         coords = voxel_coordinates(points, cfg.bounds, cfg.num_voxel_bins)
