@@ -220,12 +220,13 @@ def offline(cfg: Evaluate, out: Path) -> dict[str, Any]:
     from vla3d_jax.eval.offline import evaluate_offline
 
     report = evaluate_offline(dataclasses.replace(cfg.offline, checkpoint=cfg.checkpoint))
-    write_json(out / "results.json", {k: v for k, v in report.items() if k != "table"})
+    write_json(out / "results.json", {k: report[k] for k in ("config", "results")})
+    write_json(out / "predictions.json", report["samples"])
     (out / "report.md").write_text(
         f"# Offline evaluation of {cfg.checkpoint}\n\n{report['table']}\n"
     )
     print(report["table"])
-    print(f"wrote {out / 'report.md'}, {out / 'results.json'}")
+    print(f"wrote {out / 'report.md'}, {out / 'results.json'}, {out / 'predictions.json'}")
     return report
 
 

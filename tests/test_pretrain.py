@@ -78,6 +78,11 @@ def test_offline_evaluation_scores_every_family(run):
         if fam in results:
             assert results[fam]["parse_failures"] == 0
     assert "| family | n | BLEU-1" in report["table"]
+    samples = report["samples"]
+    assert set(samples) == set(results) and sum(len(v) for v in samples.values()) == 16
+    for fam, rows in samples.items():
+        assert len(rows) == results[fam]["n"] or fam == "localization"
+        assert all(isinstance(r["prediction"], str) and r["reference"] for r in rows)
 
 
 def test_export_from_checkpoint_runs(run, tiny_dataset, tmp_path):

@@ -187,9 +187,20 @@ def table(results: dict[str, Any]) -> str:
 
 
 def evaluate_offline(cfg: OfflineConfig) -> dict[str, Any]:
+    """-> {"config", "results" (per family), "table" (markdown), "samples" (per family, each
+    scored answer as {"prediction", "reference"}, in loader order)}."""
     vcfg, _, assets, out = collect(cfg)
     results = score(vcfg, assets, out, cfg.text_backend)
-    return {"config": dataclasses.asdict(cfg), "results": results, "table": table(results)}
+    samples = {
+        fam: [{"prediction": p, "reference": r} for p, r in zip(d["pred"], d["ref"], strict=True)]
+        for fam, d in sorted(out.items())
+    }
+    return {
+        "config": dataclasses.asdict(cfg),
+        "results": results,
+        "table": table(results),
+        "samples": samples,
+    }
 
 
 __all__: Sequence[str] = ("OfflineConfig", "evaluate_offline", "load_for_inference")
