@@ -2,6 +2,7 @@
 interrupt, refusals, and the Grain loader on the result (8 fake devices). One recording program
 is compiled for the whole module (the recorder is shared per config)."""
 
+import dataclasses
 import json
 
 import jax
@@ -169,9 +170,45 @@ def test_family_index_picks_the_records_a_family_scan_finds(first, tmp_path):
     (old / shards.INFO).write_text(json.dumps(legacy))
     only = Loader([old], "train", LoaderConfig(batch_size=4, families=("localization",)), tok)
     assert (np.asarray(next(only)["mode"]) == 1).all()
+    repeat = LoaderConfig(batch_size=4, family_repeats=(("localization", 2),))
+    with pytest.raises(ValueError, match="family_repeats needs the dataset's family_index"):
+        Loader([old], "train", repeat, tok)
     assert (
         family_rows(old, legacy, "train", ("localization",), legacy["num_records"]["train"]) is None
     )
+
+
+def test_family_repeats_read_a_family_n_times_per_epoch_in_training_only(first):
+    out, info = first
+    tok = Tokenizer.load(out / "tokenizer")
+    metas = [
+        shards.decode_sample(rec)["meta"]["family"]
+        for name in info["shards"]["train"]
+        for rec in shards.read_records(out / name)
+    ]
+    rows = family_rows(out, info, "train", gen.FAMILIES, len(metas), {"task_caption": 3})
+    want = [i for i, f in enumerate(metas) for _ in range(3 if f == "task_caption" else 1)]
+    np.testing.assert_array_equal(rows, want)
+
+    def family_counts(split, cfg):
+        counts = {}
+        for batch in Loader([out], split, cfg, tok):
+            for f in np.asarray(batch["family"]):
+                counts[gen.FAMILIES[f]] = counts.get(gen.FAMILIES[f], 0) + 1
+        return counts
+
+    cfg = LoaderConfig(batch_size=1, num_epochs=1, goal_fields=False, read_threads=1)
+    weighted = dataclasses.replace(cfg, family_repeats=(("task_caption", 3),))
+    plain, more = family_counts("train", cfg), family_counts("train", weighted)
+    assert more["task_caption"] == 3 * plain["task_caption"] > 0
+    assert {k: v for k, v in more.items() if k != "task_caption"} == {
+        k: v for k, v in plain.items() if k != "task_caption"
+    }
+    assert family_counts("val", weighted) == family_counts("val", cfg)
+    with pytest.raises(ValueError, match="family_repeats"):
+        LoaderConfig(family_repeats=(("task_caption", 0),))
+    with pytest.raises(ValueError, match="family_repeats"):
+        LoaderConfig(family_repeats=(("captions", 2),))
 
 
 def test_family_index_errors_name_the_file_and_the_families(tmp_path):

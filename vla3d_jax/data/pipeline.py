@@ -14,7 +14,7 @@ filled in as if it were data.
 import dataclasses
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -47,6 +47,9 @@ class LoaderConfig:
     max_answer_tokens: int = 96  # answer ids per sample, eos included
     max_scenes: int = 2  # <scene> slots per sample
     families: tuple[str, ...] = ()  # keep only these task families; () = all
+    # (family, n): each training record of the family is read n times per epoch (the training
+    # split only: held-out loaders are never re-weighted); needs the dataset's family index.
+    family_repeats: tuple[tuple[str, int], ...] = ()
     weights: tuple[float, ...] = ()  # per dataset mixing weights; () = sqrt(size)
     seed: int = 0  # shuffle seed
     num_epochs: int | None = None  # None: repeat forever
@@ -70,6 +73,12 @@ class LoaderConfig:
         unknown = set(self.families) - set(FAMILIES)
         if unknown:
             raise ValueError(f"LoaderConfig.families: unknown {sorted(unknown)}")
+        for family, n in self.family_repeats:
+            if family not in FAMILIES or not isinstance(n, int) or n < 1:
+                raise ValueError(
+                    f"LoaderConfig.family_repeats: ({family!r}, {n!r}) must name a family of "
+                    f"{FAMILIES} and an int >= 1"
+                )
         if self.goal_boxes not in GOAL_BOXES:
             raise ValueError(
                 f"LoaderConfig.goal_boxes must be one of {GOAL_BOXES}, got {self.goal_boxes!r}"
@@ -174,10 +183,17 @@ class _Rows:
 
 
 def family_rows(
-    directory: str | Path, info: dict[str, Any], split: str, families: Sequence[str], total: int
+    directory: str | Path,
+    info: dict[str, Any],
+    split: str,
+    families: Sequence[str],
+    total: int,
+    repeats: Mapping[str, int] | None = None,
 ) -> np.ndarray | None:
     """Indices (over the split's shards, in order, `total` records) of the records of
-    `families`, from the dataset's `family_index`; None for a dataset written without one."""
+    `families`, from the dataset's `family_index`; None for a dataset written without one.
+    A record of a family in `repeats` appears that many times in a row."""
+    repeats = repeats or {}
     index = info.get("family_index")
     if index is None:
         return None
@@ -188,8 +204,8 @@ def family_rows(
     rows, offset = [], 0
     for part in parts:
         local = np.asarray(part["rows"], np.int64)
-        wanted = [i for i, name in enumerate(part["names"]) if name in families]
-        rows.append(offset + np.flatnonzero(np.isin(local, wanted)))
+        times = np.array([(n in families) * repeats.get(n, 1) for n in part["names"]], np.int64)
+        rows.append(offset + np.repeat(np.arange(len(local)), times[local] if len(local) else 0))
         offset += len(local)
     if offset != total:
         raise shards.ShardError(f"{where}: covers {offset} records, but the shards hold {total}")
@@ -228,10 +244,16 @@ def make_dataset(
                 f"{first['views']} at {first['image_size']}; datasets mixed in one batch must match"
             )
     parts, unindexed = [], False
+    repeats = dict(cfg.family_repeats) if split == "train" else {}
     for d, info in zip(directories, infos, strict=True):
         source = grain.sources.ArrayRecordDataSource([str(p) for p in shards.shard_paths(d, split)])
-        if cfg.families:
-            rows = family_rows(d, info, split, cfg.families, len(source))
+        if cfg.families or repeats:
+            rows = family_rows(d, info, split, cfg.families or FAMILIES, len(source), repeats)
+            if rows is None and repeats:
+                raise ValueError(
+                    f"{d}: LoaderConfig.family_repeats needs the dataset's family_index, which "
+                    "this dataset (written by an older version) lacks; regenerate it"
+                )
             if rows is None:
                 unindexed = True
             else:
