@@ -28,6 +28,23 @@ job() {  # job NAME SECONDS COMMAND...
   echo "== $name: exit $?, $((SECONDS - t0)) s" | tee -a "$OUT/jobs.txt"
 }
 
+# The learning run first: it needs the session's longest stretch. 2,048 episodes (the 4-minute
+# run on them was not over-fitted); a run cut by its limit resumes with the shards it finished.
+# Generation now annotates and encodes in 8 threads (its host half was about 80% of a warm
+# shard's 42 s on one H100 host).
+job generate_calvin 620 python -m experiments.generate_data --config generate_calvin \
+  --out data/calvin --episodes 2048 --episodes-per-shard 256 --resume
+# The learning run of the backbone issue: at most 15 minutes; size --loop.max-minutes (and the
+# schedule's steps, about 25 per second expected now that the loop calls the step over flat
+# leaves with batches prefetched) to what the session has left. metrics.jsonl logs step_ms,
+# input_ms and wait_ms; the offline evaluation writes predictions.json (every answer beside
+# its reference: read the task captions).
+job pretrain_small 1200 python -m experiments.pretrain --config pretrain_small \
+  --workdir runs/pretrain_small --overwrite --sampler voxel --loader.workers 12 \
+  --loop.max-minutes 15 --optimizer.total-steps 24000 --loop.num-steps 24000 \
+  --loop.eval-every 1500 --loop.checkpoint-every 5000
+job offline_3d 200 python -m experiments.evaluate --suite offline \
+  --checkpoint runs/pretrain_small --out "$OUT/offline_3d"
 # The flat caster with the geoms of its tests on the minor axis (default) and on the leading one.
 job render_minor 120 python -m experiments.bench env --batch-sizes 1024 4096 --parts render \
   --no-gl --camera-backend flat --json "$OUT/render_flat_minor.json"
@@ -40,25 +57,15 @@ job infer_voxel 240 python -m experiments.bench infer --preset small --num-beams
 job infer_voxel_graphs 240 env XLA_FLAGS=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL \
   python -m experiments.bench infer --preset small --num-beams 1 --sampler voxel \
   --json "$OUT/infer_voxel_graphs.json"
-# 2,048 episodes: the 4-minute run on them was not over-fitted. A run cut by its limit resumes
-# with the shards it finished.
-job generate_calvin 620 python -m experiments.generate_data --config generate_calvin \
-  --out data/calvin --episodes 2048 --episodes-per-shard 256 --resume
-# The learning run of the backbone issue: at most 15 minutes; size --loop.max-minutes (and the
-# schedule's steps, about 25 per second now that the loop calls the step over flat leaves) to
-# what the session has left. metrics.jsonl logs step_ms, input_ms and wait_ms.
-job pretrain_small 1000 python -m experiments.pretrain --config pretrain_small \
-  --workdir runs/pretrain_small --overwrite --sampler voxel --loader.workers 8 \
-  --loop.max-minutes 12 --optimizer.total-steps 18000 --loop.num-steps 18000
-job offline_3d 200 python -m experiments.evaluate --suite offline \
-  --checkpoint runs/pretrain_small --out "$OUT/offline_3d"
-# The 2D-only switch trained the same way (the issue's comparison on localization).
-job pretrain_small_2d 1000 python -m experiments.pretrain --config pretrain_small_2d \
-  --workdir runs/pretrain_small_2d --overwrite --sampler voxel --loader.workers 8 \
-  --loop.max-minutes 12 --optimizer.total-steps 18000 --loop.num-steps 18000
+# The 2D-only switch trained the same way (the issue's comparison on localization), on the same
+# dataset (same seed: the same bytes in another session).
+job pretrain_small_2d 1200 python -m experiments.pretrain --config pretrain_small_2d \
+  --workdir runs/pretrain_small_2d --overwrite --loader.workers 12 \
+  --loop.max-minutes 15 --optimizer.total-steps 24000 --loop.num-steps 24000 \
+  --loop.eval-every 1500 --loop.checkpoint-every 5000
 job offline_2d 200 python -m experiments.evaluate --suite offline \
   --checkpoint runs/pretrain_small_2d --out "$OUT/offline_2d"
-job train_b128 180 python -m experiments.bench train --batch-size 128 \
+job train_b128 240 python -m experiments.bench train --sampler voxel --batch-size 128 \
   --json "$OUT/train_b128.json"
 # The behaviour-cloning baseline rows of both suites (it records and trains on its own demos).
 job bc_calvin 420 python -m experiments.evaluate --suite calvin --policy bc --chains 1000 \
