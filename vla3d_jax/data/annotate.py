@@ -68,10 +68,13 @@ FRAME_BUCKET = 8
 
 
 @functools.partial(jax.jit, static_argnames=("num_points",))
-def _clouds(depth, K, c2w, rgb, seg, lo, hi, rngs, object_ids, num_points: int):
-    """Fused clouds and boxes of F frames, one FPS key per frame; see `annotate`."""
+def _clouds(depth, K, c2w, rgb, seg, lo, hi, rng, object_ids, num_points: int):
+    """Fused clouds and boxes of F frames; see `annotate`."""
     cloud = fuse_views(depth, K, c2w, rgb=rgb, seg=seg)  # [F, V*H*W]
     inside = cloud.valid & jnp.all((cloud.points >= lo) & (cloud.points <= hi), axis=-1)
+    # With JAX's default (partitionable) threefry the first keys of a split do not depend on its
+    # count, so the real frames get the keys of `split(rng, num_frames)` whatever the padding.
+    rngs = jax.random.split(rng, depth.shape[0])
     sub = jax.vmap(lambda p, v, r: farthest_point_sampling(p, v, num_points, r))(
         cloud.points, inside, rngs
     )
@@ -130,12 +133,9 @@ def annotate(ep: Episode, cfg: AnnotateConfig = AnnotateConfig(), seed: int = 0)
     lo, hi = np.asarray(cfg.bounds.lo, np.float32), np.asarray(cfg.bounds.hi, np.float32)
     frames = ep.num_frames
     padded = -(-frames // FRAME_BUCKET) * FRAME_BUCKET
-    rngs = jax.random.split(jax.random.key(seed), frames)
-    rngs = jnp.concatenate([rngs, jnp.repeat(rngs[-1:], padded - frames, axis=0)])
     views = [_pad_frames(x, padded) for x in (ep.depth, ep.intrinsics, ep.cam2world, ep.rgb)]
-    out = _clouds(
-        *views, _pad_frames(ep.seg, padded), lo, hi, rngs, jnp.asarray(object_ids), cfg.num_points
-    )
+    seg = _pad_frames(ep.seg, padded)
+    out = _clouds(*views, seg, lo, hi, jax.random.key(seed), object_ids, cfg.num_points)
     points, colors, seg, valid, (boxes, present) = jax.tree.map(
         lambda x: np.asarray(x)[:frames], out
     )

@@ -205,7 +205,7 @@ def family_rows(
     for part in parts:
         local = np.asarray(part["rows"], np.int64)
         times = np.array([(n in families) * repeats.get(n, 1) for n in part["names"]], np.int64)
-        rows.append(offset + np.repeat(np.arange(len(local)), times[local] if len(local) else 0))
+        rows.append(offset + np.repeat(np.arange(len(local)), times[local]))
         offset += len(local)
     if offset != total:
         raise shards.ShardError(f"{where}: covers {offset} records, but the shards hold {total}")
