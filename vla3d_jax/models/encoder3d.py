@@ -44,6 +44,7 @@ class SceneTokens(NamedTuple):
     points: jax.Array  # [B, N, 3] world-frame points, metres ("2d": grid coordinates)
     valid: jax.Array  # [B, N] bool
     count: jax.Array  # [B] int32 distinct real tokens: min(N, valid lifted pixels)
+    colors: jax.Array  # [B, N, 3] float32 in [0, 1]: the token's pixel ("2d": its pooled cell)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -330,11 +331,11 @@ class Encoder3D(nnx.Module):
         """
         cfg = self.cfg
         if cfg.mode == "2d":
-            return self._tokens_2d(self._feature_maps(rgb), rgb.shape[0])
+            return self._tokens_2d(self._feature_maps(rgb), rgb)
         self._check("depth", depth, (cfg.height, cfg.width))
         self._check("intrinsics", intrinsics, (3, 3))
         self._check("cam2world", cam2world, (4, 4))
-        return self._tokens_3d(self._feature_maps(rgb), depth, intrinsics, cam2world, rng)
+        return self._tokens_3d(self._feature_maps(rgb), rgb, depth, intrinsics, cam2world, rng)
 
     def _finish(self, features: jax.Array, coords: jax.Array) -> jax.Array:
         """Project [B, N, C_backbone] to the token width, normalise, add the position encoding
@@ -343,7 +344,7 @@ class Encoder3D(nnx.Module):
         pe = position_encoding(coords, self.cfg.feature_dim)
         return x + (self.cfg.pos_scale * pe).astype(x.dtype)
 
-    def _tokens_3d(self, maps, depth, intrinsics, cam2world, rng) -> SceneTokens:
+    def _tokens_3d(self, maps, rgb, depth, intrinsics, cam2world, rng) -> SceneTokens:
         cfg = self.cfg
         stride = cfg.pixel_stride
         rows, cols = cfg._grid(cfg.height), cfg._grid(cfg.width)
@@ -363,6 +364,7 @@ class Encoder3D(nnx.Module):
         K_sub = K_sub.at[..., 0, 2].set((K[..., 0, 2] - offset) / stride + 0.5)
         K_sub = K_sub.at[..., 1, 2].set((K[..., 1, 2] - offset) / stride + 0.5)
         depth_sub = jnp.asarray(depth, jnp.float32)[:, :, rows][:, :, :, cols]
+        colors = rgb[:, :, rows][:, :, :, cols].reshape(batch, -1, 3)  # view-major like points
         cloud = geometry.fuse_views(
             depth_sub, K_sub, cam2world, min_depth=cfg.min_depth, max_depth=cfg.max_depth
         )
@@ -377,20 +379,28 @@ class Encoder3D(nnx.Module):
             picks = voxel_downsample(cloud.points, valid, cfg.voxel_size, cfg.num_points, rng)
         points = gather_points(cloud.points, picks.indices)  # [B, N, 3]
         feats = gather_points(feats, picks.indices)
+        colors = gather_points(colors, picks.indices).astype(jnp.float32) / 255.0
         coords = voxel_coordinates(points, cfg.bounds, cfg.num_voxel_bins)
-        return SceneTokens(self._finish(feats, coords), points, picks.valid, picks.count)
+        features = self._finish(feats, coords)
+        return SceneTokens(features, points, picks.valid, picks.count, colors)
 
-    def _tokens_2d(self, maps: jax.Array, batch: int) -> SceneTokens:
+    def _tokens_2d(self, maps: jax.Array, rgb: jax.Array) -> SceneTokens:
         cfg = self.cfg
+        batch = rgb.shape[0]
         gh, gw = cfg.grid_2d
-        pool_rows = _pool_matrix(maps.shape[1], gh).astype(maps.dtype)
-        pool_cols = _pool_matrix(maps.shape[2], gw).astype(maps.dtype)
-        feats = jnp.einsum("nhwc,ih,jw->nijc", maps, pool_rows, pool_cols)
-        feats = feats.reshape(batch, -1, cfg.channels)  # [B, V*gh*gw, C]
+
+        def pool(x: jax.Array) -> jax.Array:  # [N, h, w, C] -> [B, V*gh*gw, C]
+            rows = _pool_matrix(x.shape[1], gh).astype(x.dtype)
+            cols = _pool_matrix(x.shape[2], gw).astype(x.dtype)
+            return jnp.einsum("nhwc,ih,jw->nijc", x, rows, cols).reshape(batch, -1, x.shape[-1])
+
+        feats = pool(maps)
+        colors = pool(rgb.reshape((-1,) + rgb.shape[2:]).astype(jnp.float32) / 255.0)
         grid = np.stack(
             np.meshgrid(np.arange(cfg.num_views), np.arange(gh), np.arange(gw), indexing="ij"), -1
         ).reshape(-1, 3)
         coords = jnp.broadcast_to(jnp.asarray(grid, jnp.int32), (batch,) + grid.shape)
         valid = jnp.ones((batch, cfg.num_points), bool)
         count = jnp.full((batch,), cfg.num_points, jnp.int32)
-        return SceneTokens(self._finish(feats, coords), coords.astype(jnp.float32), valid, count)
+        features = self._finish(feats, coords)
+        return SceneTokens(features, coords.astype(jnp.float32), valid, count, colors)

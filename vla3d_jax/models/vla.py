@@ -19,8 +19,9 @@ from flax import nnx
 
 from vla3d_jax.data.templates import FAMILIES
 from vla3d_jax.models import decoding
-from vla3d_jax.models.encoder3d import Backbone, Encoder3D
+from vla3d_jax.models.encoder3d import Backbone, Encoder3D, SceneTokens
 from vla3d_jax.models.qformer import QFormer
+from vla3d_jax.models.scene_recon import SceneRecon
 from vla3d_jax.models.splice import Spliced, splice_scenes
 from vla3d_jax.models.t5 import T5, shift_right
 from vla3d_jax.models.vla_config import PROMPT_FIELDS, SCENE_FIELDS, Batch, VLAConfig, check_batch
@@ -31,7 +32,8 @@ def _split(rng: jax.Array | None, n: int) -> tuple[jax.Array | None, ...]:
 
 
 class VLA(nnx.Module):
-    """Scene encoder, Q-Former and T5 (submodules `encoder`, `qformer`, `t5`).
+    """Scene encoder, Q-Former and T5 (submodules `encoder`, `qformer`, `t5`), and the scene
+    reconstruction head `recon` when `cfg.recon` is enabled (None otherwise).
 
     Every method takes an optional `rng`: given, it turns dropout on and randomises the first
     farthest-point pick of each scene (training); None is deterministic (evaluation).
@@ -42,10 +44,22 @@ class VLA(nnx.Module):
         self.encoder = Encoder3D(cfg.encoder, rngs=rngs, backbone=backbone)
         self.qformer = QFormer(cfg.qformer, rngs=rngs)
         self.t5 = T5(cfg.t5, rngs=rngs)
+        self.recon = (
+            SceneRecon(cfg.recon, cfg.encoder, cfg.qformer.out_width, rngs=rngs)
+            if cfg.recon.enabled
+            else None
+        )
 
     def scene_embeddings(self, batch: Batch, rng: jax.Array | None = None) -> jax.Array:
         """The B*S scenes through encoder and Q-Former -> [B, S, Q, D]; slots whose
         `scene_valid` is False are zeros (they are masked out of the sequence as well)."""
+        return self.scene_pass(batch, rng)[1]
+
+    def scene_pass(
+        self, batch: Batch, rng: jax.Array | None = None
+    ) -> tuple[SceneTokens, jax.Array]:
+        """`scene_embeddings` with the encoder's tokens of the B*S scenes beside it (flattened
+        to B*S, slot-major within a sample)."""
         check_batch(self.cfg, batch, SCENE_FIELDS)
         k_enc, k_qf = _split(rng, 2)
         b, s = batch["rgb"].shape[:2]
@@ -62,22 +76,29 @@ class VLA(nnx.Module):
         )
         q = self.qformer(scenes.features, scenes.valid, rng=k_qf)  # [B*S, Q, D]
         q = q.reshape((b, s) + q.shape[1:])
-        return jnp.where(batch["scene_valid"][:, :, None, None], q, 0).astype(q.dtype)
+        return scenes, jnp.where(batch["scene_valid"][:, :, None, None], q, 0).astype(q.dtype)
 
-    def embed_inputs(self, batch: Batch, rng: jax.Array | None = None) -> Spliced:
+    def embed_inputs(
+        self, batch: Batch, rng: jax.Array | None = None, scenes: jax.Array | None = None
+    ) -> Spliced:
         """Prompt token embeddings with the scene embeddings spliced in -> `Spliced` with embeds
-        [B, Lp + S*Q, D] and mask [B, Lp + S*Q] bool (see `check_batch` for the checks)."""
+        [B, Lp + S*Q, D] and mask [B, Lp + S*Q] bool (see `check_batch` for the checks).
+        `scenes` are `scene_embeddings(batch, rng)` computed already (then `rng` is unused)."""
         check_batch(self.cfg, batch, SCENE_FIELDS + PROMPT_FIELDS)
         ids, mask, valid = batch["prompt_ids"], batch["prompt_mask"], batch["scene_valid"]
-        scenes = self.scene_embeddings(batch, rng)
+        if scenes is None:
+            scenes = self.scene_embeddings(batch, rng)
         return splice_scenes(
             self.t5.embed(ids), ids, mask, scenes, self.cfg.scene_token_id, scene_valid=valid
         )
 
-    def encode(self, batch: Batch, rng: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
-        """-> T5 encoder output [B, Lp + S*Q, D] and its mask [B, Lp + S*Q] bool."""
+    def encode(
+        self, batch: Batch, rng: jax.Array | None = None, scenes: jax.Array | None = None
+    ) -> tuple[jax.Array, jax.Array]:
+        """-> T5 encoder output [B, Lp + S*Q, D] and its mask [B, Lp + S*Q] bool (`scenes`: as
+        in `embed_inputs`)."""
         k_in, k_t5 = _split(rng, 2)
-        spliced = self.embed_inputs(batch, k_in)
+        spliced = self.embed_inputs(batch, k_in, scenes)
         rngs = None if k_t5 is None else nnx.Rngs(dropout=k_t5)
         return self.t5.encode(spliced.embeds, spliced.mask, rngs=rngs), spliced.mask
 
@@ -96,12 +117,21 @@ class VLA(nnx.Module):
         rngs = None if rng is None else nnx.Rngs(dropout=rng)
         return self.t5.decode(dec_ids, enc_out, enc_mask, rngs=rngs)
 
-    def __call__(self, batch: Batch, rng: jax.Array | None = None) -> jax.Array:
-        """Teacher-forced logits [B, La, V] of `batch["answer_ids"]`: `encode` then `decode`."""
+    def __call__(
+        self, batch: Batch, rng: jax.Array | None = None, scenes: jax.Array | None = None
+    ) -> jax.Array:
+        """Teacher-forced logits [B, La, V] of `batch["answer_ids"]`: `encode` then `decode`
+        (`scenes`: as in `embed_inputs`)."""
         check_batch(self.cfg, batch, ("answer_ids",))
         k_enc, k_dec = _split(rng, 2)
-        enc_out, enc_mask = self.encode(batch, k_enc)
+        enc_out, enc_mask = self.encode(batch, k_enc, scenes)
         return self.decode(batch["answer_ids"], enc_out, enc_mask, k_dec)
+
+    def scene_rng(self, rng: jax.Array | None) -> jax.Array | None:
+        """The key `__call__(batch, rng)` hands `scene_embeddings`: precomputing the scenes with
+        it gives the same forward pass as letting the call compute them."""
+        k_enc = _split(rng, 2)[0]
+        return _split(k_enc, 2)[0]
 
 
 # ------------------------------------------------------------------------------------- loss
@@ -135,9 +165,22 @@ def token_metrics(
 
 def loss_fn(model: VLA, batch: Batch, rng: jax.Array | None) -> tuple[jax.Array, dict]:
     """The train step's `loss_fn(model, batch, rng) -> (loss, metrics)`: answer-token
-    cross-entropy with dropout and random sampling drawn from `rng`."""
-    logits = model(batch, rng)
-    return token_metrics(logits, batch["answer_ids"], batch["answer_mask"], batch["family"])
+    cross-entropy with dropout and random sampling drawn from `rng`, plus `cfg.recon.weight`
+    times the scene reconstruction loss when the model has that head (then the metrics add
+    `token_loss` and the head's `recon_*`)."""
+    if model.recon is None:
+        logits = model(batch, rng)
+        return token_metrics(logits, batch["answer_ids"], batch["answer_mask"], batch["family"])
+    tokens, scenes = model.scene_pass(batch, model.scene_rng(rng))
+    logits = model(batch, rng, scenes)
+    loss, metrics = token_metrics(
+        logits, batch["answer_ids"], batch["answer_mask"], batch["family"]
+    )
+    b, s = scenes.shape[:2]
+    flat = scenes.reshape((b * s,) + scenes.shape[2:])
+    recon_loss, recon_metrics = model.recon.loss(flat, tokens, batch["scene_valid"].reshape(-1))
+    metrics = metrics | recon_metrics | {"token_loss": loss}
+    return loss + model.cfg.recon.weight * recon_loss, metrics
 
 
 def eval_loss_fn(model: VLA, batch: Batch, rng: jax.Array | None = None) -> tuple[jax.Array, dict]:

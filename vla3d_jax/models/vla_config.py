@@ -16,6 +16,7 @@ from vla3d_jax.data.templates import FAMILIES
 from vla3d_jax.models import decoding
 from vla3d_jax.models.encoder3d import Backbone, Encoder3DConfig
 from vla3d_jax.models.qformer import QFormerConfig
+from vla3d_jax.models.scene_recon import SceneReconConfig
 from vla3d_jax.models.splice import check_scene_tokens
 from vla3d_jax.models.t5 import T5Config
 
@@ -44,6 +45,8 @@ class VLAConfig:
     max_scenes: int = 2  # S scene slots per sample (initial and current / final)
     mode: str = "3d"  # "3d": lifted points with 3D positions; "2d": the paper's 2D baseline
     dtype: str = "float32"  # compute dtype of every part ("bfloat16" on accelerators)
+    # Auxiliary scene reconstruction from the scene embeddings (`scene_recon`); weight 0: none.
+    recon: SceneReconConfig = SceneReconConfig()
 
     def __post_init__(self):
         if self.mode not in ("3d", "2d"):

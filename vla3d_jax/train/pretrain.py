@@ -21,6 +21,7 @@ from vla3d_jax.data.pipeline import Loader, LoaderConfig, dataset_info
 from vla3d_jax.models import freeze
 from vla3d_jax.models import vla as vla_lib
 from vla3d_jax.models.encoder3d import SAMPLERS
+from vla3d_jax.models.scene_recon import SceneReconConfig
 from vla3d_jax.sharding import MeshConfig
 from vla3d_jax.tokenizer import Tokenizer
 from vla3d_jax.train import checkpoint as ckpt_lib
@@ -40,6 +41,8 @@ class PretrainConfig:
     mode: str = "3d"  # "3d", or "2d" for the paper's 2D baseline (no depth, no 3D positions)
     sampler: str = "fps"  # the 3D encoder's point sampler: "fps" or "voxel" (Encoder3DConfig)
     freeze: str = "all"  # trainable parameters: "all" or "paper" (T5 frozen but its embeddings)
+    # Auxiliary scene reconstruction from the scene embeddings (`--recon.weight 1` turns it on)
+    recon: SceneReconConfig = SceneReconConfig()
     dtype: str = "auto"  # compute dtype: "auto" = bfloat16 on accelerators, float32 on CPU
     loader: LoaderConfig = LoaderConfig(batch_size=32, goal_fields=False)
     optimizer: OptimizerConfig = OptimizerConfig(
@@ -83,6 +86,7 @@ def model_config(cfg: PretrainConfig, tokenizer: Tokenizer, info: dict[str, Any]
         mode=cfg.mode,
         dtype=compute_dtype(cfg.dtype),
         max_scenes=cfg.loader.max_scenes,
+        recon=cfg.recon,
     )
     # No padded rows: free decoding could emit ids the tokenizer cannot decode.
     return base.with_sampler(cfg.sampler).with_tokenizer(tokenizer)
@@ -161,12 +165,14 @@ def _paper_mask(params):
 
 def run_config(run: dict[str, Any]) -> PretrainConfig:
     """The parts of a pretraining run's stored config (checkpoint assets) that shape its model.
-    Runs saved before the point sampler was a choice used farthest-point sampling."""
+    Runs saved before the point sampler was a choice used farthest-point sampling; runs saved
+    before the reconstruction head existed have none."""
     return PretrainConfig(
         data=tuple(run["data"]),
         model=run["model"],
         mode=run["mode"],
         sampler=run.get("sampler", "fps"),
+        recon=SceneReconConfig(**run.get("recon", {})),
         dtype=run["dtype"],
         loader=LoaderConfig(max_scenes=run["loader"]["max_scenes"]),
     )
