@@ -160,14 +160,24 @@ register(
 
 # LLM pretraining (`python -m experiments.pretrain`).
 from vla3d_jax.data.pipeline import LoaderConfig  # noqa: E402
+from vla3d_jax.models.scene_recon import SceneReconConfig  # noqa: E402
 from vla3d_jax.train.loop import LoopConfig  # noqa: E402
 from vla3d_jax.train.optimizer import OptimizerConfig  # noqa: E402
 from vla3d_jax.train.pretrain import PretrainConfig  # noqa: E402
 
-register("pretrain_small", PretrainConfig(data=("data/calvin",), workdir="runs/pretrain_small"))
+# The small runs train the scene reconstruction head beside the token loss: without it the
+# from-scratch scene path is ignored by the LLM (BUILD_NOTES.md, "Why the task caption fails").
+# The 2D baseline gets its own variant of the head (its views' colours), so the two stay alike.
+SMALL_RECON = SceneReconConfig(weight=1.0)
+register(
+    "pretrain_small",
+    PretrainConfig(data=("data/calvin",), workdir="runs/pretrain_small", recon=SMALL_RECON),
+)
 register(
     "pretrain_small_2d",
-    PretrainConfig(data=("data/calvin",), workdir="runs/pretrain_small_2d", mode="2d"),
+    PretrainConfig(
+        data=("data/calvin",), workdir="runs/pretrain_small_2d", mode="2d", recon=SMALL_RECON
+    ),
 )
 register(
     "pretrain_debug",
