@@ -1,6 +1,6 @@
 """The scene reconstruction head: its targets against a numpy reference, its loss beside the
 token loss (which it leaves unchanged), gradients into the encoder, the 2D variant, config
-checks, lowering for CPU and TPU, and the pretraining run's config round trip."""
+checks and the pretraining run's config round trip (lowering for CPU and TPU: `test_vla`)."""
 
 import dataclasses
 
@@ -13,7 +13,6 @@ from flax import nnx
 from vla3d_jax.models import vla
 from vla3d_jax.models.encoder3d import Encoder3DConfig, SceneTokens
 from vla3d_jax.models.scene_recon import SceneReconConfig, cell_coordinates, targets
-from vla3d_jax.testing import assert_lowers
 
 RECON = SceneReconConfig(weight=0.5, bins=4, width=16, num_heads=2)
 B, LP, LA = 2, 12, 10
@@ -129,21 +128,6 @@ def test_empty_scene_slots_do_not_count():
 def test_bad_config_is_a_clear_error(kwargs, match):
     with pytest.raises(ValueError, match=match):
         SceneReconConfig(**kwargs)
-
-
-def test_loss_and_grad_lower_for_cpu_and_tpu():
-    cfg = dataclasses.replace(vla.VLAConfig.debug(), recon=RECON)
-    model = nnx.eval_shape(lambda: cfg.create(nnx.Rngs(0)))
-    graphdef, params = nnx.split(model)
-
-    def loss_and_grad(params, batch, rng):
-        def loss(params):
-            return vla.loss_fn(nnx.merge(graphdef, params), batch, rng)
-
-        return jax.value_and_grad(loss, has_aux=True)(params)
-
-    rng = jax.ShapeDtypeStruct((), jax.random.key(0).dtype)
-    assert_lowers(loss_and_grad, params, cfg.inputs_spec(B, LP, LA), rng)
 
 
 def test_pretrain_run_config_keeps_the_head():

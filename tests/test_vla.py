@@ -1,6 +1,7 @@
 """The full VLA model on the tiny debug config: config checks, abstract shapes, where scenes land
 in the encoder sequence, the 2D switch, a tiny overfit through the generic train step,
-constrained generation into boxes, freezing policies, and lowering for CPU and TPU."""
+constrained generation into boxes, freezing policies, and lowering for CPU and TPU (with and
+without the scene reconstruction head)."""
 
 import dataclasses
 import functools
@@ -342,8 +343,13 @@ def test_masked_optax_step_leaves_frozen_params_bit_identical():
         freeze.mask_token_rows(grads, [CFG.t5.vocab_size])
 
 
-def test_loss_and_grad_lower_for_cpu_and_tpu():
-    model = nnx.eval_shape(lambda: CFG.create(nnx.Rngs(0)))
+@pytest.mark.parametrize("recon", [False, True], ids=["plain", "recon"])
+def test_loss_and_grad_lower_for_cpu_and_tpu(recon):
+    from vla3d_jax.models.scene_recon import SceneReconConfig
+
+    cfg = dataclasses.replace(CFG, recon=SceneReconConfig(weight=1.0, bins=4, width=16))
+    cfg = cfg if recon else CFG
+    model = nnx.eval_shape(lambda: cfg.create(nnx.Rngs(0)))
     graphdef, params = nnx.split(model)
 
     def loss_and_grad(params, batch, rng):
@@ -353,4 +359,4 @@ def test_loss_and_grad_lower_for_cpu_and_tpu():
         return jax.value_and_grad(loss, has_aux=True)(params)
 
     rng = jax.ShapeDtypeStruct((), jax.random.key(0).dtype)
-    assert_lowers(loss_and_grad, params, CFG.inputs_spec(B, LP, LA), rng)
+    assert_lowers(loss_and_grad, params, cfg.inputs_spec(B, LP, LA), rng)
