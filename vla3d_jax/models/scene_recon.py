@@ -96,11 +96,13 @@ def targets(
     ijk = jnp.clip(jnp.floor(rel * cfg.bins), 0, cfg.bins - 1).astype(jnp.int32)
     cell = (ijk[..., 0] * cfg.bins + ijk[..., 1]) * cfg.bins + ijk[..., 2]  # [B, N]
     w = inside.astype(jnp.float32)
-    rows = jnp.arange(cell.shape[0])[:, None]
-    num_cells = cfg.bins**3
-    count = jnp.zeros((cell.shape[0], num_cells), jnp.float32).at[rows, cell].add(w)
-    color_sum = jnp.zeros((cell.shape[0], num_cells, 3), jnp.float32)
-    color_sum = color_sum.at[rows, cell].add(tokens.colors * w[..., None])
+
+    def one_scene(cell, w, colors):  # a scatter per scene, vmapped: batch-parallel when sharded
+        count = jnp.zeros(cfg.bins**3, jnp.float32).at[cell].add(w)
+        color_sum = jnp.zeros((cfg.bins**3, 3), jnp.float32).at[cell].add(colors * w[:, None])
+        return count, color_sum
+
+    count, color_sum = jax.vmap(one_scene)(cell, w, tokens.colors)
     return count > 0, color_sum / jnp.maximum(count, 1.0)[..., None]
 
 
