@@ -9,7 +9,8 @@
 # written: bench diffusion, the PyTorch UNet, the 1000-chain expert timing, bench infer voxel,
 # the loader workers (17 steps/s with 8), the 1000-chain evaluation with the small model, the
 # rewritten flat caster (76k frames/s), bench rollout (20.6k env-steps/s), the RLBench-like
-# suite with the small model (212 s). The dataset is not kept between sessions: the pretraining
+# suite with the small model (212 s), both caster layouts (render only), batch-1 latency with
+# command buffers, bench train at batch 128. The dataset is not kept between sessions: the pretraining
 # jobs need generate_calvin in the same session (about 8 minutes on one H100).
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -36,27 +37,16 @@ job generate_calvin 620 python -m experiments.generate_data --config generate_ca
   --out data/calvin --episodes 2048 --episodes-per-shard 256 --resume
 # The learning run of the backbone issue: at most 15 minutes; size --loop.max-minutes (and the
 # schedule's steps, about 25 per second expected now that the loop calls the step over flat
-# leaves with batches prefetched) to what the session has left. metrics.jsonl logs step_ms,
-# input_ms and wait_ms; the offline evaluation writes predictions.json (every answer beside
-# its reference: read the task captions).
+# leaves with batches prefetched) to what the session has left. The config now trains the
+# scene reconstruction head (recon_* metrics). metrics.jsonl logs step_ms, input_ms and
+# wait_ms; the offline evaluation writes predictions.json (every answer beside its reference:
+# read the task captions).
 job pretrain_small 1200 python -m experiments.pretrain --config pretrain_small \
   --workdir runs/pretrain_small --overwrite --sampler voxel --loader.workers 12 \
   --loop.max-minutes 15 --optimizer.total-steps 24000 --loop.num-steps 24000 \
   --loop.eval-every 1500 --loop.checkpoint-every 5000
 job offline_3d 200 python -m experiments.evaluate --suite offline \
   --checkpoint runs/pretrain_small --out "$OUT/offline_3d"
-# The flat caster with the geoms of its tests on the minor axis (default) and on the leading one.
-job render_minor 120 python -m experiments.bench env --batch-sizes 1024 4096 --parts render \
-  --no-gl --camera-backend flat --json "$OUT/render_flat_minor.json"
-job render_leading 120 python -m experiments.bench env --batch-sizes 1024 4096 --parts render \
-  --no-gl --camera-backend flat --flat-geoms-leading --json "$OUT/render_flat_leading.json"
-# Batch-1 action latency (goal 20 ms; 26.3 measured, 25 of it the 64 decode steps, launch-bound),
-# then the same with XLA's command buffers (CUDA graphs) extended to while loops and conditionals.
-job infer_voxel 240 python -m experiments.bench infer --preset small --num-beams 1 \
-  --sampler voxel --json "$OUT/infer_voxel.json"
-job infer_voxel_graphs 240 env XLA_FLAGS=--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL \
-  python -m experiments.bench infer --preset small --num-beams 1 --sampler voxel \
-  --json "$OUT/infer_voxel_graphs.json"
 # The 2D-only switch trained the same way (the issue's comparison on localization), on the same
 # dataset (same seed: the same bytes in another session).
 job pretrain_small_2d 1200 python -m experiments.pretrain --config pretrain_small_2d \
@@ -65,8 +55,14 @@ job pretrain_small_2d 1200 python -m experiments.pretrain --config pretrain_smal
   --loop.eval-every 1500 --loop.checkpoint-every 5000
 job offline_2d 200 python -m experiments.evaluate --suite offline \
   --checkpoint runs/pretrain_small_2d --out "$OUT/offline_2d"
-job train_b128 240 python -m experiments.bench train --sampler voxel --batch-size 128 \
-  --json "$OUT/train_b128.json"
+# The leading-axis layout rendered 2.07x as fast, but the whole env bench did not finish within
+# 150 s with it (the minor axis: about 100 s): which program is slow, compile or run?
+# Control with render alone first (the suspect: its program compiled in 48 s with the minor axis).
+job env_leading_cr 420 python -m experiments.bench env --batch-sizes 4096 --no-gl \
+  --parts control_render --camera-backend flat --flat-geoms-leading \
+  --json "$OUT/env_leading_cr_4096.json"
+job train_b256 300 python -m experiments.bench train --sampler voxel --batch-size 256 \
+  --json "$OUT/train_b256.json"
 # The behaviour-cloning baseline rows of both suites (it records and trains on its own demos).
 job bc_calvin 420 python -m experiments.evaluate --suite calvin --policy bc --chains 1000 \
   --bc.demos 512 --bc.steps 2000 --out "$OUT/bc_calvin"
