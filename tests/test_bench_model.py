@@ -137,6 +137,9 @@ def test_peak_table_and_config_errors():
     r = bm.TrainBench().resolved()  # CPU: the debug preset and its sizes, float32
     assert (r.preset, r.dtype, r.batch_size, r.prompt_len) == ("debug", "float32", 4, 32)
     assert bm.TrainBench(preset="small", batch_size=8).resolved().prompt_len == 128
+    assert not bm.TrainBench().model_config().recon.enabled  # the backbone alone by default
+    with_head = bm.TrainBench(recon=bm.SceneReconConfig(weight=1.0)).model_config()
+    assert with_head.recon.enabled and with_head.encoder.mode == "3d"
     with pytest.raises(ValueError, match="preset must be one of"):
         bm.TrainBench(preset="large")
     with pytest.raises(ValueError, match="batch_size must be an int >= 1"):

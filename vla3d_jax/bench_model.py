@@ -24,6 +24,7 @@ from vla3d_jax import runtime, sharding
 from vla3d_jax.models import decoding
 from vla3d_jax.models import t5 as t5_lib
 from vla3d_jax.models import vla as vla_lib
+from vla3d_jax.models.scene_recon import SceneReconConfig
 from vla3d_jax.models.vla import VLAConfig
 from vla3d_jax.train import state as state_lib
 from vla3d_jax.train import step as step_lib
@@ -121,6 +122,9 @@ class TrainBench(ModelBench):
     steps: int = 20  # timed train steps
     devices: int = 1  # devices of the (data-parallel) mesh; FLOPs and MFU are per device
     peak_flops: float | None = None  # per-device peak FLOP/s for MFU; None: PEAK_BF16_FLOPS
+    # The scene reconstruction head beside the token loss ("vla" part); `--recon.weight 1` times
+    # the step as `pretrain_small` trains it. Off by default: the backbone alone.
+    recon: SceneReconConfig = SceneReconConfig()
 
     def __post_init__(self):
         super().__post_init__()
@@ -128,6 +132,9 @@ class TrainBench(ModelBench):
             raise ValueError(f"TrainBench.part must be 'vla' or 't5', got {self.part!r}")
         if self.peak_flops is not None and not self.peak_flops > 0:
             raise ValueError(f"TrainBench.peak_flops must be > 0 or None, got {self.peak_flops}")
+
+    def model_config(self) -> VLAConfig:
+        return dataclasses.replace(super().model_config(), recon=self.recon)
 
 
 @dataclasses.dataclass(frozen=True)
