@@ -61,7 +61,7 @@ job offline_2d 200 python -m experiments.evaluate --suite offline \
 job env_leading_cr 420 python -m experiments.bench env --batch-sizes 4096 --no-gl \
   --parts control_render --camera-backend flat --flat-geoms-leading \
   --json "$OUT/env_leading_cr_4096.json"
-job train_b256 300 python -m experiments.bench train --sampler voxel --batch-size 256 \
+job train_b256 300 python -m experiments.bench train --sampler voxel --batch-size 256 --recon.weight 1 \
   --json "$OUT/train_b256.json"
 # The behaviour-cloning baseline rows of both suites (it records and trains on its own demos).
 job bc_calvin 420 python -m experiments.evaluate --suite calvin --policy bc --chains 1000 \
