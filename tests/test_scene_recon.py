@@ -89,8 +89,7 @@ def test_recon_gradient_reaches_the_encoder_and_qformer():
     def recon_only(params):
         m = nnx.merge(graphdef, params)
         tokens, scenes = m.scene_pass(batch)
-        flat = scenes.reshape((-1,) + scenes.shape[2:])
-        return m.recon.loss(flat, tokens, jnp.asarray(batch["scene_valid"]).reshape(-1))[0]
+        return m.recon.loss(scenes, tokens, batch["scene_valid"])[0]
 
     grads = nnx.to_pure_dict(jax.grad(recon_only)(params))
     for part in ("encoder", "qformer", "recon"):

@@ -139,11 +139,12 @@ class SceneRecon(nnx.Module):
     def loss(
         self, scenes: jax.Array, tokens: SceneTokens, scene_valid: jax.Array
     ) -> tuple[jax.Array, dict[str, jax.Array]]:
-        """scenes: [B, Q, D] embeddings of the tokens' scenes; scene_valid: [B] bool -> (loss,
-        metrics `recon_occupancy`, `recon_color`, `recon_iou`: the means over present scenes;
-        `recon_occupancy` and `recon_iou` are 0 in "2d" mode, where every cell is occupied)."""
+        """scenes: [..., Q, D] embeddings of the tokens' B scenes (any leading axes of B in all,
+        e.g. the model's [B, S]); scene_valid: [...] bool -> (loss, metrics `recon_occupancy`,
+        `recon_color`, `recon_iou`: the means over present scenes; `recon_occupancy` and
+        `recon_iou` are 0 in "2d" mode, where every cell is occupied)."""
         occupied, color = targets(self.cfg, self.encoder_cfg, tokens)
-        out = self(scenes)
+        out = self(scenes.reshape((-1,) + scenes.shape[-2:]))
         logit, rgb = out[..., 0], jax.nn.sigmoid(out[..., 1:])
         occ = occupied.astype(jnp.float32)
         n_occ = occ.sum(-1)
@@ -158,7 +159,7 @@ class SceneRecon(nnx.Module):
             occ_term += 0.5 * (per_cell * (1.0 - occ)).sum(-1) / jnp.maximum(n_free, 1.0)
             pred = logit > 0
             iou = (pred & occupied).sum(-1) / jnp.maximum((pred | occupied).sum(-1), 1)
-        w = scene_valid.astype(jnp.float32)
+        w = jnp.reshape(scene_valid, -1).astype(jnp.float32)
         n = jnp.maximum(w.sum(), 1.0)
 
         def mean(x: jax.Array) -> jax.Array:

@@ -168,17 +168,14 @@ def loss_fn(model: VLA, batch: Batch, rng: jax.Array | None) -> tuple[jax.Array,
     cross-entropy with dropout and random sampling drawn from `rng`, plus `cfg.recon.weight`
     times the scene reconstruction loss when the model has that head (then the metrics add
     `token_loss` and the head's `recon_*`)."""
-    if model.recon is None:
-        logits = model(batch, rng)
-        return token_metrics(logits, batch["answer_ids"], batch["answer_mask"], batch["family"])
     tokens, scenes = model.scene_pass(batch, model.scene_rng(rng))
     logits = model(batch, rng, scenes)
     loss, metrics = token_metrics(
         logits, batch["answer_ids"], batch["answer_mask"], batch["family"]
     )
-    b, s = scenes.shape[:2]
-    flat = scenes.reshape((b * s,) + scenes.shape[2:])
-    recon_loss, recon_metrics = model.recon.loss(flat, tokens, batch["scene_valid"].reshape(-1))
+    if model.recon is None:
+        return loss, metrics
+    recon_loss, recon_metrics = model.recon.loss(scenes, tokens, batch["scene_valid"])
     metrics = metrics | recon_metrics | {"token_loss": loss}
     return loss + model.cfg.recon.weight * recon_loss, metrics
 
