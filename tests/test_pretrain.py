@@ -71,6 +71,8 @@ def test_offline_evaluation_scores_every_family(run):
         str(workdir), max_samples=16, batch_size=8, max_len=40, text_backend="python"
     )
     report = evaluate_offline(cfg)
+    saved = sorted(int(p.name) for p in (workdir / "checkpoints").iterdir() if p.name.isdigit())
+    assert report["config"]["step"] == saved[-1]  # the latest, by default
     results = report["results"]
     assert "localization" in results and 0.0 <= results["localization"]["IoU"] <= 100.0
     assert results["localization"]["parse_failures"] == 0  # constrained decoding
@@ -83,6 +85,14 @@ def test_offline_evaluation_scores_every_family(run):
     for fam, rows in samples.items():
         assert len(rows) == results[fam]["n"] or fam == "localization"
         assert all(isinstance(r["prediction"], str) and r["reference"] for r in rows)
+
+
+def test_offline_evaluation_refuses_an_unsaved_step(run):
+    from vla3d_jax.eval.offline import OfflineConfig, evaluate_offline
+
+    workdir, _, _ = run
+    with pytest.raises(FileNotFoundError, match="no checkpoint at step 7"):
+        evaluate_offline(OfflineConfig(str(workdir), step=7))
 
 
 def test_export_from_checkpoint_runs(run, tiny_dataset, tmp_path):

@@ -27,6 +27,8 @@ from vla3d_jax.eval.actions import action_errors, action_token_accuracy
 from vla3d_jax.eval.localization import localization_scores
 from vla3d_jax.eval.text import caption_metrics
 from vla3d_jax.models import vla as vla_lib
+from vla3d_jax.train import checkpoint as ckpt_lib
+from vla3d_jax.train.loop import CHECKPOINT_DIR
 from vla3d_jax.train.pretrain import model_from_checkpoint
 
 TEXT_FAMILIES = (
@@ -42,6 +44,7 @@ class OfflineConfig:
     """Offline evaluation of a pretraining checkpoint."""
 
     checkpoint: str  # the pretraining workdir
+    step: int | None = None  # the checkpoint's step; None = the latest saved
     data: tuple[str, ...] = ()  # dataset directories; () = those the run trained on
     split: str = "val"  # held-out split
     max_samples: int = 512  # samples scored (in loader order, one pass at most)
@@ -67,7 +70,7 @@ def _bounds(assets: dict[str, Any]) -> tuple[tk.BoxBounds, tk.ActionBounds]:
 def collect(cfg: OfflineConfig):
     """Generate answers for up to `max_samples` held-out samples; per family lists of
     predictions, references, ids and targets."""
-    vcfg, tokenizer, graphdef, params, assets = load_for_inference(cfg.checkpoint)
+    vcfg, tokenizer, graphdef, params, assets = load_for_inference(cfg.checkpoint, cfg.step)
     run = assets["config"]
     data = cfg.data or tuple(run["data"])
     loader_cfg = LoaderConfig(
@@ -188,7 +191,10 @@ def table(results: dict[str, Any]) -> str:
 
 def evaluate_offline(cfg: OfflineConfig) -> dict[str, Any]:
     """-> {"config", "results" (per family), "table" (markdown), "samples" (per family, each
-    scored answer as {"prediction", "reference"}, in loader order)}."""
+    scored answer as {"prediction", "reference"}, in loader order)}. The config names the
+    step evaluated (the latest saved one when `cfg.step` is None)."""
+    step = ckpt_lib.resolve_step(Path(cfg.checkpoint) / CHECKPOINT_DIR, cfg.step)
+    cfg = dataclasses.replace(cfg, step=step)
     vcfg, _, assets, out = collect(cfg)
     results = score(vcfg, assets, out, cfg.text_backend)
     samples = {

@@ -215,7 +215,8 @@ class Checkpointer:
         self.close()
 
 
-def _step_dir(directory: str | Path, step: int | None) -> Path:
+def resolve_step(directory: str | Path, step: int | None = None) -> int:
+    """`step` if it is saved under `directory`, the latest saved step if `step` is None."""
     directory = Path(directory).absolute()
     manager = ocp.CheckpointManager(directory, options=ocp.CheckpointManagerOptions(create=False))
     steps = list(manager.all_steps())
@@ -223,7 +224,11 @@ def _step_dir(directory: str | Path, step: int | None) -> Path:
     manager.close()
     if step is None or step not in steps:
         raise FileNotFoundError(f"no checkpoint at step {step} in {directory}; saved: {steps}")
-    return directory / str(step)
+    return step
+
+
+def _step_dir(directory: str | Path, step: int | None) -> Path:
+    return Path(directory).absolute() / str(resolve_step(directory, step))
 
 
 def restore_params_only(
