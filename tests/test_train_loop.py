@@ -3,6 +3,7 @@ non-finite stop and interruption, on the tiny regression model."""
 
 import json
 import struct
+import threading
 
 import grain
 import jax
@@ -119,6 +120,34 @@ def test_an_iterator_error_in_the_prefetch_thread_reaches_the_loop(tmp_path, mes
         with pytest.raises(OSError, match="unreadable"):
             fetch.next()
     assert not fetch.close()
+
+
+def test_a_blocked_iterator_stops_the_loop_with_a_timeout(tmp_path, mesh):
+    # As a Grain loader does when one of its worker processes died while starting: next()
+    # never returns, and closing it would wait on the same dead worker.
+    class Blocked(ArrayIterator):
+        closed = False
+
+        def __next__(self):
+            if self.index == 3:
+                threading.Event().wait()
+            return super().__next__()
+
+        def close(self):
+            self.closed = True
+
+    it = Blocked()
+    with pytest.raises(TimeoutError, match="no batch from the data iterator within 1 s"):
+        _train(tmp_path, mesh, 6, it=it, data_timeout_s=1.0)
+    assert not it.closed  # left alone: closing it would block the same way
+    assert checkpoint.Checkpointer(tmp_path / loop.CHECKPOINT_DIR).all_steps() == [2]
+    fetch = Prefetcher(Blocked(), mesh, depth=2, limit=6, timeout_s=0.2)
+    assert [fetch.next()[1] for _ in range(3)] == [{"index": i} for i in (1, 2, 3)]
+    with pytest.raises(TimeoutError):
+        fetch.next()
+    assert fetch.blocked and not fetch.close()  # returns at once, without joining the thread
+    with pytest.raises(ValueError, match="data_timeout_s must be >= 0"):
+        loop.LoopConfig(data_timeout_s=-1.0)
 
 
 def test_resume_with_a_grain_iterator(tmp_path, mesh):

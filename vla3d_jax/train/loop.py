@@ -68,6 +68,9 @@ class LoopConfig:
     # Batches a background thread keeps ready on the devices ahead of the step (taking them from
     # the iterator and copying them over while the loop dispatches); 0: taken between steps.
     prefetch: int = 2
+    # With prefetch: stop with TimeoutError when no batch comes for this many seconds (a data
+    # iterator that blocks forever, e.g. on a loader worker that died while starting); 0: wait.
+    data_timeout_s: float = 600.0
 
     def __post_init__(self):
         for field in ("num_steps", "log_every", "checkpoint_every", "keep", "max_nonfinite"):
@@ -75,6 +78,8 @@ class LoopConfig:
                 raise ValueError(f"LoopConfig.{field} must be >= 1, got {getattr(self, field)}")
         if self.prefetch < 0:
             raise ValueError(f"LoopConfig.prefetch must be >= 0, got {self.prefetch}")
+        if self.data_timeout_s < 0:
+            raise ValueError(f"LoopConfig.data_timeout_s must be >= 0, got {self.data_timeout_s}")
         if self.eval_every < 0:
             raise ValueError(f"LoopConfig.eval_every must be >= 0, got {self.eval_every}")
         if self.max_minutes < 0:
@@ -245,16 +250,19 @@ def train(
             loop_cfg.num_steps, step, enabled=None if loop_cfg.progress else False
         )
         cleanup.callback(progress.close)
-        if callable(getattr(train_iter, "close", None)):
-            cleanup.callback(train_iter.close)
         data_state = train_iter.get_state()
-        fetch = Prefetcher(train_iter, mesh, loop_cfg.prefetch, loop_cfg.num_steps - step)
+        fetch = Prefetcher(
+            train_iter, mesh, loop_cfg.prefetch, loop_cfg.num_steps - step, loop_cfg.data_timeout_s
+        )
 
-        def stop_fetching() -> None:  # before train_iter.close: the thread stops reading first
+        def close_input() -> None:  # the thread stops reading first
             if fetch.close():  # it read ahead of the last step: rewind to where training ended
                 train_iter.set_state(data_state)
+            # A blocked iterator is left as it is: closing it would wait on it as well.
+            if not fetch.blocked and callable(getattr(train_iter, "close", None)):
+                train_iter.close()
 
-        cleanup.callback(stop_fetching)
+        cleanup.callback(close_input)
 
         def save(force: bool) -> None:
             if force or checkpoints.should_save(step):

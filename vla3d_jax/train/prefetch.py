@@ -6,6 +6,10 @@ a checkpoint taken after training on that batch must record for an exact resume.
 a background thread keeps up to `depth` batches ready on the devices, so taking the next batch
 and copying it to the devices overlap the loop's dispatch of the step instead of following it;
 with 0 each batch is taken when asked for. The batches are the same either way.
+
+With a thread, `next()` waits at most `timeout_s` for a batch and then raises `TimeoutError`:
+an iterator that never returns (a Grain worker process that died while starting leaves the
+loader waiting forever) stops the run with a message instead of hanging it.
 """
 
 import copy
@@ -29,12 +33,19 @@ class Prefetcher:
     """`next()` -> `(batch, data_state)` (StopIteration when `it` runs out); at most `limit`
     batches are taken from `it`. `close()` stops the thread, which touches `it` only between
     the constructor and `close`, and says whether it had taken batches that `next()` never gave
-    out (the caller may then rewind `it` with `set_state`)."""
+    out (the caller may then rewind `it` with `set_state`). With `depth` > 0, `next()` raises
+    `TimeoutError` after waiting `timeout_s` for a batch (0: no limit); the thread is then left
+    to itself (a daemon: it cannot be stopped inside `it`), `blocked` is set, and `close()` does
+    not wait for it."""
 
-    def __init__(self, it: Any, mesh: Mesh, depth: int, limit: int):
+    def __init__(self, it: Any, mesh: Mesh, depth: int, limit: int, timeout_s: float = 0.0):
         if depth < 0:
             raise ValueError(f"prefetch depth must be >= 0, got {depth}")
+        if timeout_s < 0:
+            raise ValueError(f"prefetch timeout_s must be >= 0, got {timeout_s}")
         self._it, self._mesh, self._depth, self._limit = it, mesh, depth, limit
+        self._timeout = timeout_s or None
+        self.blocked = False  # no batch came within the timeout: the iterator is stuck
         self._taken = self._given = 0
         self._stop = threading.Event()
         self._queue: queue.Queue = queue.Queue(max(depth, 1))
@@ -70,7 +81,15 @@ class Prefetcher:
             item = _take(self._it, self._mesh)
             self._given += 1
             return item
-        item = self._queue.get()
+        try:
+            item = self._queue.get(timeout=self._timeout)
+        except queue.Empty:
+            self.blocked = True
+            raise TimeoutError(
+                f"no batch from the data iterator within {self._timeout:.0f} s (the loop's "
+                "data timeout): it is blocked, for example on a loader worker process that "
+                "died while starting (see the log above for its traceback)"
+            ) from None
         if item is _END or isinstance(item, BaseException):
             self._queue.put(item)  # the thread has stopped: later calls see the same
             if item is _END:
@@ -81,6 +100,8 @@ class Prefetcher:
 
     def close(self) -> bool:
         self._stop.set()
+        if self.blocked:  # the thread is stuck inside the iterator: it cannot be joined
+            return False
         if self._thread is not None:
             self._thread.join()
         return self._taken > self._given  # without a thread nothing is taken ahead
