@@ -10,8 +10,9 @@
 # the loader workers (17 steps/s with 8), the 1000-chain evaluation with the small model, the
 # rewritten flat caster (76k frames/s), bench rollout (20.6k env-steps/s), the RLBench-like
 # suite with the small model (212 s), both caster layouts (render only), batch-1 latency with
-# command buffers, bench train at batch 128. The dataset is not kept between sessions: the pretraining
-# jobs need generate_calvin in the same session (about 8 minutes on one H100).
+# command buffers, bench train at batch 128, the 2D-only run on 2,048 episodes with its head
+# (14,688 steps). The dataset is not kept between sessions: the pretraining job needs
+# generate_calvin in the same session (about 6 minutes on one H200).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:-runs/accelerator}
@@ -29,32 +30,21 @@ job() {  # job NAME SECONDS COMMAND...
   echo "== $name: exit $?, $((SECONDS - t0)) s" | tee -a "$OUT/jobs.txt"
 }
 
-# The learning run first: it needs the session's longest stretch. 2,048 episodes (the 4-minute
-# run on them was not over-fitted); a run cut by its limit resumes with the shards it finished.
-# Generation now annotates and encodes in 8 threads (its host half was about 80% of a warm
-# shard's 42 s on one H100 host).
+# The learning run first: it needs the session's longest stretch. 2,048 episodes (354 s on one
+# H200 with generation's threads); a run cut by its limit resumes with the shards it finished.
 job generate_calvin 620 python -m experiments.generate_data --config generate_calvin \
   --out data/calvin --episodes 2048 --episodes-per-shard 256 --resume
-# The learning run of the backbone issue: at most 15 minutes; size --loop.max-minutes (and the
-# schedule's steps, about 25 per second expected now that the loop calls the step over flat
-# leaves with batches prefetched) to what the session has left. The config now trains the
-# scene reconstruction head (recon_* metrics). metrics.jsonl logs step_ms, input_ms and
-# wait_ms; the offline evaluation writes predictions.json (every answer beside its reference:
-# read the task captions).
+# The 3D run the same way as the recorded 2D one (benchmarks/learn_h200_2048_head: 14,688
+# steps, 6 loader workers, evaluated and saved every 1,500 steps), alone on the GPU: about 8
+# minutes at the measured 33.6 steps/s. The configs now hold the voxel sampler, the
+# reconstruction head and the task-caption repeats of those runs. The loop stops with a
+# TimeoutError if the loader blocks (LoopConfig.data_timeout_s) instead of hanging.
 job pretrain_small 1200 python -m experiments.pretrain --config pretrain_small \
-  --workdir runs/pretrain_small --overwrite --sampler voxel --loader.workers 12 \
-  --loop.max-minutes 15 --optimizer.total-steps 24000 --loop.num-steps 24000 \
-  --loop.eval-every 1500 --loop.checkpoint-every 5000
+  --workdir runs/pretrain_small --overwrite --loader.workers 6 --loop.max-minutes 15 \
+  --optimizer.total-steps 14688 --loop.num-steps 14688 --loop.eval-every 1500 \
+  --loop.checkpoint-every 1500 --loop.keep 12
 job offline_3d 200 python -m experiments.evaluate --suite offline \
   --checkpoint runs/pretrain_small --out "$OUT/offline_3d"
-# The 2D-only switch trained the same way (the issue's comparison on localization), on the same
-# dataset (same seed: the same bytes in another session).
-job pretrain_small_2d 1200 python -m experiments.pretrain --config pretrain_small_2d \
-  --workdir runs/pretrain_small_2d --overwrite --loader.workers 12 \
-  --loop.max-minutes 15 --optimizer.total-steps 24000 --loop.num-steps 24000 \
-  --loop.eval-every 1500 --loop.checkpoint-every 5000
-job offline_2d 200 python -m experiments.evaluate --suite offline \
-  --checkpoint runs/pretrain_small_2d --out "$OUT/offline_2d"
 # The leading-axis layout rendered 2.07x as fast, but the whole env bench did not finish within
 # 150 s with it (the minor axis: about 100 s): which program is slow, compile or run?
 # Control with render alone first (the suspect: its program compiled in 48 s with the minor axis).

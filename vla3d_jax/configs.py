@@ -169,14 +169,30 @@ from vla3d_jax.train.pretrain import PretrainConfig  # noqa: E402
 # from-scratch scene path is ignored by the LLM (BUILD_NOTES.md, "Why the task caption fails").
 # The 2D baseline gets its own variant of the head (its views' colours), so the two stay alike.
 SMALL_RECON = SceneReconConfig(weight=1.0)
+# Each training task caption is read three times per epoch (4.8% of the records, about 13% of
+# the samples then): with the head, this recipe took the 3D model's held-out task-caption
+# BLEU-4 from 0 to 55 on the 33-task set (BUILD_NOTES.md, "The reconstruction head on the
+# 33-task set"). The 3D run's voxel sampler is the one those runs used (8x faster batch-1
+# encode; the 2D mode samples no points).
+SMALL_LOADER = dataclasses.replace(PretrainConfig().loader, family_repeats=(("task_caption", 3),))
 register(
     "pretrain_small",
-    PretrainConfig(data=("data/calvin",), workdir="runs/pretrain_small", recon=SMALL_RECON),
+    PretrainConfig(
+        data=("data/calvin",),
+        workdir="runs/pretrain_small",
+        sampler="voxel",
+        recon=SMALL_RECON,
+        loader=SMALL_LOADER,
+    ),
 )
 register(
     "pretrain_small_2d",
     PretrainConfig(
-        data=("data/calvin",), workdir="runs/pretrain_small_2d", mode="2d", recon=SMALL_RECON
+        data=("data/calvin",),
+        workdir="runs/pretrain_small_2d",
+        mode="2d",
+        recon=SMALL_RECON,
+        loader=SMALL_LOADER,
     ),
 )
 register(
