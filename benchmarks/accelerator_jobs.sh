@@ -45,6 +45,10 @@ job pretrain_small 1200 python -m experiments.pretrain --config pretrain_small \
   --loop.checkpoint-every 1500 --loop.keep 12
 job offline_3d 200 python -m experiments.evaluate --suite offline \
   --checkpoint runs/pretrain_small --out "$OUT/offline_3d"
+# The recorded tables score 512 held-out samples (77 boxes: one box is 1.3 points of Acc@25);
+# 2,048 samples (about 300 boxes) tell 60% apart from the 2D model's 57% more surely.
+job offline_3d_2048 400 python -m experiments.evaluate --suite offline \
+  --checkpoint runs/pretrain_small --offline.max-samples 2048 --out "$OUT/offline_3d_2048"
 # The leading-axis layout rendered 2.07x as fast, but the whole env bench did not finish within
 # 150 s with it (the minor axis: about 100 s): which program is slow, compile or run?
 # Control with render alone first (the suspect: its program compiled in 48 s with the minor axis).
