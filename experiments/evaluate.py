@@ -10,6 +10,8 @@
     python -m experiments.evaluate --suite offline --checkpoint DIR --out DIR   # per family
     python -m experiments.evaluate --suite calvin --policy expert --chains 8 --length 2 \
         --out runs/eval/debug --overwrite                  # a debug size: minutes on CPU
+    python -m experiments.evaluate --suite calvin --policy expert --devices 0 --out DIR
+                                                # the worlds split over every visible device
 
 Writes into `--out`: `report.md` (the results table in the paper's layout, the protocol card and,
 for CALVIN, per-task success), `results.json` (card + summary), `episodes.json` (every chain or
@@ -33,6 +35,7 @@ from vla3d_jax.eval.offline import OfflineConfig
 from vla3d_jax.export.policy import PolicyConfig
 from vla3d_jax.infer import WorldModelConfig
 from vla3d_jax.runtime import enable_compilation_cache, prepare_run_dir, write_json
+from vla3d_jax.sharding import devices_mesh
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,6 +53,7 @@ class Evaluate:
     steps: int = 0  # step budget per subtask / episode (0: 360 for calvin, 300 for rlbench)
     calls: int = 0  # policy calls per subtask / episode (a keyframe budget; 0: none)
     chunk: int = 0  # chains / episodes per compiled batch (0: all at once)
+    devices: int = 1  # devices the worlds of each chunk are split over (0: every device)
     seed: int = 0  # evaluation seed
     image_size: tuple[int, int] = (128, 128)  # rendered views (H, W) when a policy needs images
     strips: int = 4  # rollouts drawn as PNG strips (0: none; adds a front view to the env)
@@ -135,6 +139,7 @@ def _suite(cfg: Evaluate):
     from envs_mjx.tasks import playtable
     from vla3d_jax.eval import calvin, rlbench
 
+    mesh = devices_mesh(cfg.devices)
     views, size = _views(cfg)
     record = dict(record_every=cfg.strip_every, record_worlds=cfg.strips)
     params: dict = {}
@@ -150,7 +155,7 @@ def _suite(cfg: Evaluate):
             max_calls=cfg.calls,
             **record,
         )
-        return calvin.CalvinEval(env, policy, ev_cfg), env, params.get("params")
+        return calvin.CalvinEval(env, policy, ev_cfg, mesh), env, params.get("params")
     envs = rlbench.make_envs(views=views, image_size=size)
     policy = _policy(cfg, envs[0], params)
     ev_cfg = rlbench.RLBenchEvalConfig(
@@ -161,7 +166,7 @@ def _suite(cfg: Evaluate):
         chunk=cfg.chunk,
         **record,
     )
-    return rlbench.RLBenchEval(envs, policy, ev_cfg), envs[0], params.get("params")
+    return rlbench.RLBenchEval(envs, policy, ev_cfg, mesh), envs[0], params.get("params")
 
 
 def _card(cfg: Evaluate, ev: Any, env: Any, wall: float) -> protocol.ProtocolCard:
@@ -192,6 +197,7 @@ def _card(cfg: Evaluate, ev: Any, env: Any, wall: float) -> protocol.ProtocolCar
             "platform": platform.platform(),
             "wall time": f"{wall:.0f} s (compile included)",
             "chunk": cfg.chunk or "all at once",
+            "devices": ev.engine.world_multiple,
         },
     )
 

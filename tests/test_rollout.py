@@ -16,6 +16,7 @@ import pytest
 from flax import nnx
 
 from envs_mjx.trivial import PointReach, PointReachConfig
+from vla3d_jax import sharding
 from vla3d_jax.data.schema import Episode
 from vla3d_jax.eval import baselines
 from vla3d_jax.eval import rollout as ro
@@ -222,6 +223,38 @@ def test_chunked_rollouts_equal_one_batch_and_reuse_one_program():
     assert len(traces) == 2  # one program for 7 worlds, one for chunks of 3 (padded last)
     gaps = np.linalg.norm(np.diff(whole["final"][:, :3], axis=0), axis=-1)
     assert gaps.min() > 1e-3  # the worlds really differ
+
+
+def test_worlds_split_over_a_mesh_give_the_same_results():
+    mesh = sharding.make_mesh(sharding.MeshConfig(), jax.devices()[:4])
+    box = baselines.RandomConfig(low=(-0.3, -0.3, 0.05), high=(0.3, 0.3, 0.4), horizon=2)
+    cfg = ro.RolloutConfig(max_steps=40)
+    policy = baselines.random_policy(box)  # per-world keys: the worlds' batch must not matter
+    alone = ro.Engine(ENV, policy, cfg, TEXTS, switch=_switch)
+    split = ro.Engine(ENV, policy, cfg, TEXTS, switch=_switch, mesh=mesh)
+    assert (alone.world_multiple, split.world_multiple) == (1, 4)
+
+    def chunk(engine, indices):
+        chains = np.stack([indices % 3, (indices + 1) % 3], 1).astype(np.int32)
+        out = engine.run(None, _with_task(reset(_keys(len(indices))), chains[:, 0]),
+                         jnp.asarray(chains), _keys(len(indices), 1), jnp.bool_(False))  # fmt: skip
+        if engine is split:  # the program ran on the mesh: every output split over it
+            assert len(out["success"].sharding.device_set) == 4
+        host = jax.device_get(out)
+        return {"success": host["success"], "first": host["first"], "calls": host["calls"],
+                "final": host["state"].obs["proprio"]}  # fmt: skip
+
+    whole = chunk(alone, np.arange(8))
+    parts = chunk(split, np.arange(8))
+    for key in whole:
+        np.testing.assert_array_equal(parts[key], whole[key], err_msg=key)
+    assert whole["success"].any() and not whole["success"].all()  # a real mix
+    # run_chunked rounds a chunk up to the mesh's multiple: 7 chains run as 8 worlds.
+    shapes = []
+    out = ro.run_chunked(7, 0, lambda idx, n: shapes.append(len(idx)) or {"i": idx}, multiple=4)
+    assert shapes == [8] and out["i"].tolist() == list(range(7))
+    with pytest.raises(ValueError, match="6 worlds do not split over the mesh's 4 devices"):
+        split.run(None, reset(_keys(6)), jnp.zeros((6, 2), jnp.int32), _keys(6), jnp.bool_(False))
 
 
 def test_random_policy_scores_near_zero_where_the_oracle_always_succeeds():

@@ -37,6 +37,17 @@ def test_mesh_errors():
             MeshConfig(**bad)
 
 
+def test_devices_mesh_takes_the_first_devices_or_all():
+    n = len(jax.devices())
+    assert sharding.devices_mesh(1) is None  # one device: nothing to split
+    mesh = sharding.devices_mesh(4)
+    assert mesh.size == 4 and list(mesh.devices.flat) == jax.devices()[:4]
+    assert sharding.devices_mesh(0).size == n
+    for bad in (-1, n + 1):
+        with pytest.raises(ValueError, match=f"visible devices, got {bad}"):
+            sharding.devices_mesh(bad)
+
+
 def test_shard_batch_splits_leading_axis_and_mean_matches():
     mesh = sharding.make_mesh(MeshConfig(fsdp=2))
     x = np.random.default_rng(0).normal(size=(16, 3)).astype(np.float32)

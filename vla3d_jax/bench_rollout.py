@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vla3d_jax import sharding
 from vla3d_jax.runtime import hardware
 
 POLICIES = ("expert", "random")
@@ -33,6 +34,7 @@ class RolloutBench:
     views: tuple[str, ...] = ("front", "wrist")  # rendered views
     image_size: tuple[int, int] = (128, 128)  # rows, columns per view
     repeats: int = 2  # timed calls after the first; the best is reported
+    devices: int = 1  # devices the worlds are split over (0: every device); batches divide by it
     seed: int = 0
     json: str | None = None  # write the results here
 
@@ -63,7 +65,7 @@ def _evaluator(cfg: RolloutBench, chains: int):
     ev_cfg = calvin.CalvinConfig(
         chains=chains, length=cfg.length, steps_per_task=cfg.steps, seed=cfg.seed, record_worlds=0
     )
-    return calvin.CalvinEval(env, policy, ev_cfg)
+    return calvin.CalvinEval(env, policy, ev_cfg, sharding.devices_mesh(cfg.devices))
 
 
 def _call(ev, indices: np.ndarray) -> tuple[float, dict[str, Any]]:
@@ -84,6 +86,7 @@ def bench_batch(cfg: RolloutBench, batch: int) -> dict[str, Any]:
     steps = int(out["steps"])
     return {
         "batch": batch,
+        "devices": ev.engine.world_multiple,
         "first_call_s": first_s,
         "run_s": best,
         "loop_steps": steps,

@@ -59,6 +59,16 @@ def make_mesh(cfg: MeshConfig, devices: list[jax.Device] | None = None) -> Mesh:
     return jax.make_mesh((data, cfg.fsdp), AXES, axis_types=auto, devices=devices)
 
 
+def devices_mesh(count: int) -> Mesh | None:
+    """A data-parallel mesh of the first `count` devices (0: every device), for work split over
+    a batch only (rollout worlds); None when that is one device."""
+    available = jax.devices()
+    if count < 0 or count > len(available):
+        raise ValueError(f"devices: need 0 (all) .. {len(available)} visible devices, got {count}")
+    chosen = available[:count] if count else available
+    return None if len(chosen) == 1 else make_mesh(MeshConfig(), chosen)
+
+
 def batch_sharding(mesh: Mesh) -> NamedSharding:
     """The sharding of every batch leaf: leading axis over all devices, other axes whole."""
     return NamedSharding(mesh, P(BATCH_AXES))

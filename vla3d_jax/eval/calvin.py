@@ -23,6 +23,9 @@ Protocol (REFERENCE.md "CALVIN protocol"):
 
 All chains of a chunk run in one jitted program (`rollout.Engine` with `switch=env.set_task`);
 chunks reuse it. A reset program per chunk comes first: its symbolic states seed the chains.
+With `mesh` (`CalvinEval(env, policy, config, mesh)`), each chunk's chains are split over the
+mesh's devices, the chunk rounded up to a multiple of their count: the same chains and
+episodes, with the physics equal up to float rounding (a subtask may end a step sooner or later).
 """
 
 import dataclasses
@@ -32,6 +35,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh
 
 from envs_mjx.env import split_keys
 from envs_mjx.tasks.base import TaskSpec, sample_chain
@@ -131,7 +135,13 @@ def summarise(chains: np.ndarray, success: np.ndarray, task_names: Sequence[str]
 class CalvinEval:
     """The CALVIN-like protocol for one policy on one playtable env (see the module docstring)."""
 
-    def __init__(self, env: PlaytableEnv, policy: Policy, config: CalvinConfig = CalvinConfig()):
+    def __init__(
+        self,
+        env: PlaytableEnv,
+        policy: Policy,
+        config: CalvinConfig = CalvinConfig(),
+        mesh: Mesh | None = None,
+    ):
         self.env, self.policy, self.config = env, policy, config
         rollout = RolloutConfig(
             max_steps=config.steps_per_task,
@@ -141,7 +151,7 @@ class CalvinEval:
             record_worlds=max(config.record_worlds, 1),
         )
         self.texts = tuple(t.instruction for t in env.tasks)
-        self.engine = Engine(env, policy, rollout, self.texts, switch=env.set_task)
+        self.engine = Engine(env, policy, rollout, self.texts, switch=env.set_task, mesh=mesh)
         self.reset = batched_reset_task(env)
         self.frames: dict[str, np.ndarray] | None = None  # the first chunk's recording
 
@@ -182,9 +192,8 @@ class CalvinEval:
     ) -> dict[str, Any]:
         """Every chain; returns per-chain arrays and `summary` (see `summarise`)."""
         cfg = self.config
-        out = run_chunked(
-            cfg.chains, cfg.chunk, lambda idx, n: self.run_chunk(params, idx, n), progress
-        )
+        run = lambda idx, n: self.run_chunk(params, idx, n)  # noqa: E731
+        out = run_chunked(cfg.chains, cfg.chunk, run, progress, self.engine.world_multiple)
         out["summary"] = summarise(out["chain"], out["success"], self.env.task_names)
         out["summary"]["diverged"] = int(out["diverged"].sum())
         return out

@@ -27,6 +27,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh
 
 from envs_mjx.env import State, split_keys, tree_where
 from envs_mjx.tasks import rlbench as rb
@@ -127,6 +128,7 @@ class RLBenchEval:
         envs: tuple[rb.RLBenchEnv, rb.RLBenchEnv],
         policy: Policy,
         config: RLBenchEvalConfig = RLBenchEvalConfig(),
+        mesh: Mesh | None = None,
     ):
         self.env, self.unseen_env = envs
         if self.env.config.variation != SEEN_VARIATION or self.unseen_env.config.variation_set != (
@@ -143,7 +145,7 @@ class RLBenchEval:
         )
         self.texts = instruction_texts()
         self.engine = Engine(
-            self.env, policy, rollout, self.texts, instruction_index=instruction_index
+            self.env, policy, rollout, self.texts, instruction_index=instruction_index, mesh=mesh
         )
         self.reset_seen = batched_reset_task(self.env)
         self.reset_unseen = batched_reset_task(self.unseen_env)
@@ -193,9 +195,8 @@ class RLBenchEval:
     ) -> dict[str, Any]:
         """Every episode; per-episode arrays and `summary` (per column, see `summarise`)."""
         cfg = self.config
-        out = run_chunked(
-            self.num_episodes, cfg.chunk, lambda idx, n: self.run_chunk(params, idx, n), progress
-        )
+        run = lambda idx, n: self.run_chunk(params, idx, n)  # noqa: E731
+        out = run_chunked(self.num_episodes, cfg.chunk, run, progress, self.engine.world_multiple)
         out["summary"] = summarise(
             cfg.columns, out["column"], out["success"], out["first"], out["diverged"]
         )

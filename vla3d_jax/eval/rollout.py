@@ -45,12 +45,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
 from envs_mjx import camera as camlib
 from envs_mjx.control import euler_to_mat, rotation_error
 from envs_mjx.env import Env, MjxEnv, Obs, State, split_keys, tree_where
 from envs_mjx.tasks.base import SceneTaskEnv
 from envs_mjx.trivial import PointReach
+from vla3d_jax import sharding
 from vla3d_jax.sharding import quick_compile_options
 
 MODES = ("dense", "keyframe")
@@ -224,7 +227,9 @@ class Engine:
     `switch(state, task_id) -> state` (one world) starts a next subtask without a reset (the
     env's `set_task`); without it, tasks have one column. `renderer`: "auto" (`batch_renderer`)
     or a callable `(batched state) -> image obs`. `ee_pose(state) -> [7]` (one world) is the
-    current pose the keyframe executor measures against.
+    current pose the keyframe executor measures against. `mesh`: the worlds of each `run` are
+    split over its devices (the batch must divide by its size) and the policy parameters
+    replicated on it; None: wherever the inputs are (one device).
     """
 
     def __init__(
@@ -238,6 +243,7 @@ class Engine:
         switch: Callable[[State, jax.Array], State] | None = None,
         renderer: Any = "auto",
         ee_pose: Callable[[State], jax.Array] = default_ee_pose,
+        mesh: Mesh | None = None,
     ):
         if env.action_size != ACTION_SIZE:
             raise ValueError(
@@ -260,7 +266,29 @@ class Engine:
         self.renderer = batch_renderer(env) if renderer == "auto" else renderer
         self.ee_pose = ee_pose
         self.dt = float(env.dt)
-        self.run = jax.jit(self._run, donate_argnums=(1,))
+        self.mesh = mesh
+        self._program = jax.jit(self._run, donate_argnums=(1,))
+
+    @property
+    def world_multiple(self) -> int:
+        """What a batch of worlds must divide by: the mesh's device count (1 without one)."""
+        return 1 if self.mesh is None else self.mesh.size
+
+    def run(
+        self, params: Any, state: State, tasks: jax.Array, keys: jax.Array, record: jax.Array
+    ) -> dict[str, Any]:
+        """The rollout program (see `_run`; `state` is donated), on the engine's mesh if any."""
+        if self.mesh is not None:
+            batch = state.done.shape[0]
+            if batch % self.mesh.size:
+                raise ValueError(
+                    f"Engine: {batch} worlds do not split over the mesh's {self.mesh.size} "
+                    "devices: make the batch (the evaluation's chunk) a multiple of it"
+                )
+            worlds = sharding.batch_sharding(self.mesh)
+            state, tasks, keys = jax.device_put((state, tasks, keys), worlds)
+            params = jax.device_put(params, NamedSharding(self.mesh, P()))
+        return self._program(params, state, tasks, keys, record)
 
     def frames(self, num_subtasks: int) -> int:
         """Frames recorded per world for chains of `num_subtasks` (0 when not recording)."""
@@ -500,17 +528,23 @@ def run_chunked(
     chunk: int,
     fn: Callable[[np.ndarray, int], dict[str, np.ndarray]],
     progress: Callable[[int, dict[str, np.ndarray]], None] | None = None,
+    multiple: int = 1,
 ) -> dict[str, np.ndarray]:
     """Run episodes 0..num-1 through `fn(indices, chunk_number) -> {name: [chunk, ...]}` in
-    chunks of `chunk` (0 or >= num: one chunk). The last chunk is padded with copies of its first
-    index so that every call has the same shape (one compiled program); padded rows are dropped.
-    Returns every output concatenated over episodes; `progress(done, partial)` after each chunk.
+    chunks of `chunk` (0 or >= num: one chunk), rounded up to a multiple of `multiple` (an
+    engine's `world_multiple`). Chunks short of that size (the last one) are padded with copies
+    of their first index so that every call has the same shape (one compiled program); padded
+    rows are dropped. Returns every output concatenated over episodes; `progress(done, partial)`
+    after each chunk.
     """
     if num < 1:
         raise ValueError(f"run_chunked: need at least one episode, got {num}")
     if chunk < 0:
         raise ValueError(f"run_chunked: chunk must be >= 0 (0 = all at once), got {chunk}")
+    if multiple < 1:
+        raise ValueError(f"run_chunked: multiple must be >= 1, got {multiple}")
     chunk = num if chunk == 0 else min(chunk, num)
+    chunk = -(-chunk // multiple) * multiple
     parts: list[dict[str, np.ndarray]] = []
     for n, lo in enumerate(range(0, num, chunk)):
         indices = np.arange(lo, min(lo + chunk, num))
