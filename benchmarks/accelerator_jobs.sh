@@ -20,15 +20,7 @@ shift || true
 mkdir -p "$OUT"
 WANT=" $* "
 
-job() {  # job NAME SECONDS COMMAND...
-  local name=$1 limit=$2
-  shift 2
-  if [ "$WANT" != "  " ] && [[ "$WANT" != *" $name "* ]]; then return; fi
-  echo "== $name (limit ${limit}s): $*" | tee -a "$OUT/jobs.txt"
-  local t0=$SECONDS
-  timeout --signal=INT --kill-after=20 "$limit" "$@" >"$OUT/$name.log" 2>&1
-  echo "== $name: exit $?, $((SECONDS - t0)) s" | tee -a "$OUT/jobs.txt"
-}
+. benchmarks/job.sh
 
 # The learning run first: it needs the session's longest stretch. 2,048 episodes (354 s on one
 # H200 with generation's threads); a run cut by its limit resumes with the shards it finished.

@@ -16,14 +16,7 @@ cd "$(dirname "$0")/.."
 OUT=${1:-runs/alignment}
 mkdir -p "$OUT"
 
-job() {  # job NAME SECONDS COMMAND...
-  local name=$1 limit=$2
-  shift 2
-  echo "== $name (limit ${limit}s): $*" | tee -a "$OUT/jobs.txt"
-  local t0=$SECONDS
-  timeout --signal=INT --kill-after=20 "$limit" "$@" >"$OUT/$name.log" 2>&1
-  echo "== $name: exit $?, $((SECONDS - t0)) s" | tee -a "$OUT/jobs.txt"
-}
+. benchmarks/job.sh
 export XLA_PYTHON_CLIENT_PREALLOCATE=false  # several processes share the GPU
 
 job generate_calvin 420 python -m experiments.generate_data --config generate_calvin \

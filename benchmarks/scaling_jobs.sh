@@ -18,14 +18,7 @@ N=$(nvidia-smi --list-gpus | wc -l)
 [ "$N" -ge 2 ] || { echo "needs at least 2 GPUs, found $N" >&2; exit 1; }
 COUNTS=$(python3 -c "print(' '.join(str(c) for c in (1, 2, 4, 8) if c <= $N))")
 
-job() {  # job NAME SECONDS COMMAND...
-  local name=$1 limit=$2
-  shift 2
-  echo "== $name (limit ${limit}s): $*" | tee -a "$OUT/jobs.txt"
-  local t0=$SECONDS
-  timeout --signal=INT --kill-after=20 "$limit" "$@" >"$OUT/$name.log" 2>&1
-  echo "== $name: exit $?, $((SECONDS - t0)) s" | tee -a "$OUT/jobs.txt"
-}
+. benchmarks/job.sh
 
 for c in $COUNTS; do  # the small config at batch 128 (launch-bound at 32 on one GPU)
   job "train_${c}gpu" 400 python -m experiments.bench train --preset small --sampler voxel \
