@@ -54,7 +54,6 @@ from envs_mjx.env import Env, MjxEnv, Obs, State, split_keys, tree_where
 from envs_mjx.tasks.base import SceneTaskEnv
 from envs_mjx.trivial import PointReach
 from vla3d_jax import sharding
-from vla3d_jax.sharding import quick_compile_options
 
 MODES = ("dense", "keyframe")
 ACTION_SIZE = 7  # xyz (m), extrinsic XYZ Euler angles (rad), gripper opening in [0, 1]
@@ -184,7 +183,7 @@ def batched_reset_task(env: Env) -> Callable[[jax.Array, jax.Array], State]:
     """`jit(vmap(env.reset_task))`, one per env object, so that every evaluator of that env in a
     process shares its compiled resets. (keys [B], task ids [B]) -> batched states. It runs once
     per batch of episodes, so on CPU it compiles quickly (`sharding.quick_compile_options`)."""
-    return jax.jit(jax.vmap(env.reset_task), compiler_options=quick_compile_options())
+    return jax.jit(jax.vmap(env.reset_task), compiler_options=sharding.quick_compile_options())
 
 
 def default_instruction_index(state: State) -> jax.Array:
