@@ -16,7 +16,7 @@ from vla3d_jax.data import shards
 from vla3d_jax.data.pipeline import Loader, LoaderConfig, dataset_info, family_rows
 from vla3d_jax.sharding import MeshConfig, make_mesh
 from vla3d_jax.tokenizer import Tokenizer
-from vla3d_jax.tokens import parse_box
+from vla3d_jax.tokens import BoxBounds, parse_box
 
 
 def _files(d):
@@ -224,3 +224,9 @@ def test_family_index_errors_name_the_file_and_the_families(tmp_path):
     info["family_index"]["train"] = []
     with pytest.raises(shards.ShardError, match="dataset_info.json family_index"):
         family_rows(tmp_path, info, "train", ("localization",), 2)
+
+
+def test_clouds_and_boxes_must_share_one_workspace():
+    other = dataclasses.replace(gen.GenerateConfig().annotate, bounds=BoxBounds())
+    with pytest.raises(ValueError, match="annotate.bounds and templates.box_bounds must be"):
+        dataclasses.replace(gen.GenerateConfig(), annotate=other)

@@ -3,11 +3,15 @@ describes itself, and a run refuses an existing workdir."""
 
 import dataclasses
 import json
+import shutil
 
 import numpy as np
 import pytest
 
 from experiments import pretrain
+from vla3d_jax.data.shards import INFO
+from vla3d_jax.data.sim import SIM_WORKSPACE
+from vla3d_jax.tokens import BoxBounds
 from vla3d_jax.train.pretrain import model_from_checkpoint
 
 
@@ -36,6 +40,20 @@ def test_checkpoint_describes_itself(run):
     assert assets["dataset_statistics"][0]["actions"]["count"] > 0
     assert "action_bounds" in assets and params
     assert vcfg.encoder.sampler == assets["config"]["sampler"] == "fps"
+    # The encoder's voxel grid (and the head's cells) cover the dataset's workspace.
+    assert vcfg.encoder.bounds == SIM_WORKSPACE == BoxBounds(**assets["box_bounds"])
+
+
+def test_datasets_of_another_workspace_are_refused(run, tiny_dataset, tmp_path):
+    data, _ = tiny_dataset
+    other = tmp_path / "other"
+    shutil.copytree(data, other)
+    info = json.loads((other / INFO).read_text())
+    info["config"]["templates"]["box_bounds"] = {"lo": [-0.5, -0.5, 0.0], "hi": [0.5, 0.5, 1.0]}
+    (other / INFO).write_text(json.dumps(info))
+    args = ["--config", "pretrain_debug", "--workdir", str(tmp_path / "w")]
+    with pytest.raises(ValueError, match=r"other: its workspace \(templates.box_bounds\)"):
+        pretrain.main([*args, "--data", str(data), str(other)])
 
 
 def test_run_config_keeps_the_point_sampler(run):

@@ -352,3 +352,37 @@ def test_rlbench_objects_can_be_grasped(rlbench_run):
     assert q[2, umbrella + 2] > mjcf.UMBRELLA_STAND_HEIGHT, "umbrella still in its stand"
     assert q[3, knife + 2] - q0[3, knife + 2] > 0.06, "knife not lifted"
     assert _touching(d, 3, sc.finger_pad_geoms[0], [sc.geom_id("knife_handle")])
+
+
+@pytest.mark.parametrize("name", scene.SCENE_NAMES)
+def test_the_sim_workspace_holds_every_object_and_fixture(name):
+    """The `<loc>` / cloud / encoder workspace of the sim data is the controller's target box,
+    and every geom but the arm's, the table's and the floor's lies inside it."""
+    from vla3d_jax.data.sim import SIM_ACTION_BOUNDS, SIM_WORKSPACE
+
+    cfg = control.ControlConfig()
+    assert SIM_WORKSPACE.lo == cfg.workspace_low and SIM_WORKSPACE.hi == cfg.workspace_high
+    assert (SIM_ACTION_BOUNDS.xyz_lo, SIM_ACTION_BOUNDS.xyz_hi) == (
+        SIM_WORKSPACE.lo,
+        SIM_WORKSPACE.hi,
+    )
+    m = scene.load_scene(name).mj_model
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    arm = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "link0")
+    lo, hi = np.asarray(SIM_WORKSPACE.lo), np.asarray(SIM_WORKSPACE.hi)
+    checked = 0
+    for g in range(m.ngeom):
+        body = m.geom_bodyid[g]
+        if body == 0 or m.body_rootid[body] == arm:
+            continue  # the world's geoms (floor, table) and the arm
+        half = (
+            np.abs(d.geom_xmat[g].reshape(3, 3)) @ m.geom_size[g]
+            if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX
+            else np.full(3, m.geom_rbound[g])
+        )
+        name_g = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g)
+        assert (d.geom_xpos[g] - half >= lo - 1e-3).all(), name_g
+        assert (d.geom_xpos[g] + half <= hi + 1e-3).all(), name_g
+        checked += 1
+    assert checked >= 10

@@ -109,7 +109,7 @@ class ModelBench:
         vcfg = make(
             num_views=cfg.views, height=cfg.height, width=cfg.width, dtype=cfg.dtype, **vocab
         )
-        return vcfg if cfg.sampler is None else vcfg.with_sampler(cfg.sampler)
+        return vcfg if cfg.sampler is None else vcfg.with_encoder(sampler=cfg.sampler)
 
 
 @dataclasses.dataclass(frozen=True)

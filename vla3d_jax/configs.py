@@ -128,7 +128,7 @@ register(
 # Data generation (`python -m experiments.generate_data`).
 from vla3d_jax.data.annotate import AnnotateConfig  # noqa: E402
 from vla3d_jax.data.generate import GenerateConfig  # noqa: E402
-from vla3d_jax.data.sim import SIM_ACTION_BOUNDS, RecordConfig  # noqa: E402
+from vla3d_jax.data.sim import SIM_ACTION_BOUNDS, SIM_WORKSPACE, RecordConfig  # noqa: E402
 from vla3d_jax.data.templates import TemplateConfig  # noqa: E402
 
 register("generate_calvin", GenerateConfig(out="data/calvin"))
@@ -149,9 +149,12 @@ register(
             frame_every=10,
             image_size=(48, 64),
         ),
-        annotate=AnnotateConfig(num_points=256),
+        annotate=AnnotateConfig(num_points=256, bounds=SIM_WORKSPACE),
         templates=TemplateConfig(
-            localization_objects=2, action_frames=1, action_bounds=SIM_ACTION_BOUNDS
+            localization_objects=2,
+            action_frames=1,
+            action_bounds=SIM_ACTION_BOUNDS,
+            box_bounds=SIM_WORKSPACE,
         ),
         val_fraction=0.25,
     ),

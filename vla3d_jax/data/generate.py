@@ -24,7 +24,13 @@ from tqdm import tqdm
 from vla3d_jax.data import shards
 from vla3d_jax.data.annotate import AnnotateConfig, annotate
 from vla3d_jax.data.schema import ACTION_SIZE, SCHEMA_VERSION, Episode
-from vla3d_jax.data.sim import SIM_ACTION_BOUNDS, RecordConfig, Recorder, recorder_for
+from vla3d_jax.data.sim import (
+    SIM_ACTION_BOUNDS,
+    SIM_WORKSPACE,
+    RecordConfig,
+    Recorder,
+    recorder_for,
+)
 from vla3d_jax.data.templates import FAMILIES, Annotator, TemplateConfig
 from vla3d_jax.runtime import prepare_run_dir, write_json
 from vla3d_jax.tokenizer import TokenizerConfig
@@ -43,8 +49,12 @@ class GenerateConfig:
     seed: int = 0  # everything is a function of it
     val_fraction: float = 0.1  # share of episodes held out (by a hash of the episode index)
     record: RecordConfig = RecordConfig()
-    annotate: AnnotateConfig = AnnotateConfig()
-    templates: TemplateConfig = TemplateConfig(action_bounds=SIM_ACTION_BOUNDS)
+    # Clouds and boxes (annotate.bounds) and the <loc> bins (templates.box_bounds) share one
+    # workspace, the sim scenes' own.
+    annotate: AnnotateConfig = AnnotateConfig(bounds=SIM_WORKSPACE)
+    templates: TemplateConfig = TemplateConfig(
+        action_bounds=SIM_ACTION_BOUNDS, box_bounds=SIM_WORKSPACE
+    )
     tokenizer: TokenizerConfig = TokenizerConfig(hard_vocab_limit=False)
     resume: bool = False  # continue an interrupted run in `out`
     overwrite: bool = False  # delete `out` first
@@ -62,6 +72,11 @@ class GenerateConfig:
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(
                 f"GenerateConfig.val_fraction must be in [0, 1), got {self.val_fraction}"
+            )
+        if self.annotate.bounds != self.templates.box_bounds:
+            raise ValueError(
+                "GenerateConfig.annotate.bounds and templates.box_bounds must be the same "
+                f"workspace, got {self.annotate.bounds} and {self.templates.box_bounds}"
             )
 
 

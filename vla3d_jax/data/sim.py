@@ -21,14 +21,25 @@ import jax.numpy as jnp
 import numpy as np
 
 from vla3d_jax.data.schema import Episode, ObjectRef, find_span
-from vla3d_jax.tokens import ActionBounds
+from vla3d_jax.tokens import ActionBounds, BoxBounds
 
 SUITES = ("calvin", "rlbench")
 
-# Action bins for the sim scenes: the experts grasp top-down (roll near pi), so the roll window is
-# centred on pi, where the generic (-pi, pi] window would flip between its first and last bin.
+# The sim scenes' workspace, metres in their world frame (robot base at the origin, x across the
+# table to the cabinet at x = 0.76): the controller's target box (`envs_mjx.control.ControlConfig`
+# workspace_low / workspace_high), so every object, fixture and reachable target lies inside it.
+# It is what `<loc>` bins, clouds, the 3D encoder's voxel coordinates and action positions cover.
+# The generic `BoxBounds()` (x and y in [-0.5, 0.5]) would clip the near row of blocks, the
+# sliding cabinet and the lightbulb, and spend half its x bins behind the robot.
+SIM_WORKSPACE = BoxBounds(lo=(-0.1, -0.7, 0.0), hi=(0.9, 0.7, 0.8))
+# Action bins for the sim scenes: positions over the workspace; the experts grasp top-down (roll
+# near pi), so the roll window is centred on pi, where the generic (-pi, pi] window would flip
+# between its first and last bin.
 SIM_ACTION_BOUNDS = ActionBounds(
-    rot_lo=(0.0, -math.pi, -math.pi), rot_hi=(2 * math.pi, math.pi, math.pi)
+    xyz_lo=SIM_WORKSPACE.lo,
+    xyz_hi=SIM_WORKSPACE.hi,
+    rot_lo=(0.0, -math.pi, -math.pi),
+    rot_hi=(2 * math.pi, math.pi, math.pi),
 )
 
 # How language names each segmented object (RLBench cups get their colour at record time).

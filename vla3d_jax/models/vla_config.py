@@ -154,9 +154,10 @@ class VLAConfig:
             first_special_id = t5.vocab_size - NUM_SPECIAL
         return cls(encoder, qformer, t5, first_special_id, **overrides)
 
-    def with_sampler(self, sampler: str) -> "VLAConfig":
-        """This config with the 3D encoder's point sampler ("fps" or "voxel")."""
-        return dataclasses.replace(self, encoder=dataclasses.replace(self.encoder, sampler=sampler))
+    def with_encoder(self, **changes: Any) -> "VLAConfig":
+        """This config with `Encoder3DConfig` fields replaced, e.g. the point sampler ("fps" or
+        "voxel") or the workspace `bounds` of the dataset the model reads."""
+        return dataclasses.replace(self, encoder=dataclasses.replace(self.encoder, **changes))
 
     def with_tokenizer(self, tokenizer: Any, vocab_multiple: int = 1) -> "VLAConfig":
         """This config with the vocabulary size, pad / eos / start ids and special-token ids of

@@ -32,6 +32,7 @@ from vla3d_jax.models import vla as vla_lib
 from vla3d_jax.models.projector import ProjectorConfig
 from vla3d_jax.sharding import MeshConfig
 from vla3d_jax.tokenizer import Tokenizer
+from vla3d_jax.tokens import BoxBounds
 from vla3d_jax.train import align_model, pretrain, weights
 from vla3d_jax.train import checkpoint as ckpt_lib
 from vla3d_jax.train.align_model import CONDITIONS, LossWeights
@@ -222,6 +223,12 @@ def run_align(cfg: AlignConfig) -> dict[str, float]:
                 "align on the datasets the LLM was pretrained with"
             )
     infos = [dataset_info(d) for d in data]
+    for d, info in zip(data, infos, strict=True):
+        if BoxBounds(**info["config"]["templates"]["box_bounds"]) != src.vcfg.encoder.bounds:
+            raise ValueError(
+                f"{d}: its workspace (templates.box_bounds) differs from the one the LLM "
+                f"checkpoint ({cfg.llm_workdir}) was trained on, {src.vcfg.encoder.bounds}"
+            )
     mesh = sharding.make_mesh(cfg.mesh)
     optimizer = align_model.make_align_optimizer(
         cfg.optimizer, src.vcfg, cfg.condition, cfg.lora_rank
@@ -235,7 +242,7 @@ def run_align(cfg: AlignConfig) -> dict[str, float]:
         "config": json.loads(json.dumps(dataclasses.asdict(cfg))),
         "data": list(data),
         "tokenizer": ckpt_lib.encode_bytes(src.tokenizer.to_bytes()),
-        "llm": {k: src.llm_assets[k] for k in ("config", "dataset_features")},
+        "llm": {k: src.llm_assets[k] for k in ("config", "dataset_features", "box_bounds")},
         "rgbd": src.rgbd_assets,
         "point": src.point_assets,
         "dataset_statistics": [info["statistics"] for info in infos],

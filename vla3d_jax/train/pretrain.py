@@ -24,6 +24,7 @@ from vla3d_jax.models.encoder3d import SAMPLERS
 from vla3d_jax.models.scene_recon import SceneReconConfig
 from vla3d_jax.sharding import MeshConfig
 from vla3d_jax.tokenizer import Tokenizer
+from vla3d_jax.tokens import BoxBounds
 from vla3d_jax.train import checkpoint as ckpt_lib
 from vla3d_jax.train.loop import LoopConfig, held_out_eval, train
 from vla3d_jax.train.optimizer import OptimizerConfig, make_optimizer
@@ -75,12 +76,16 @@ def compute_dtype(name: str) -> str:
     return "float32" if jax.default_backend() == "cpu" else "bfloat16"
 
 
-def model_config(cfg: PretrainConfig, tokenizer: Tokenizer, info: dict[str, Any]):
-    """The VLAConfig for the dataset's views and image size and the tokenizer's ids."""
-    h, w = info["features"]["image_size"]
+def model_config(
+    cfg: PretrainConfig, tokenizer: Tokenizer, features: dict[str, Any], box_bounds: dict
+) -> vla_lib.VLAConfig:
+    """The VLAConfig for the dataset's views and image size (`features` of its info), its
+    workspace (`box_bounds`, the `<loc>` bounds, which the 3D encoder's voxel coordinates and
+    the reconstruction head's cells then cover) and the tokenizer's ids."""
+    h, w = features["image_size"]
     preset = getattr(vla_lib.VLAConfig, cfg.model)
     base = preset(
-        num_views=len(info["features"]["views"]),
+        num_views=len(features["views"]),
         height=h,
         width=w,
         mode=cfg.mode,
@@ -89,7 +94,13 @@ def model_config(cfg: PretrainConfig, tokenizer: Tokenizer, info: dict[str, Any]
         recon=cfg.recon,
     )
     # No padded rows: free decoding could emit ids the tokenizer cannot decode.
-    return base.with_sampler(cfg.sampler).with_tokenizer(tokenizer)
+    bounds = BoxBounds(**box_bounds)
+    return base.with_encoder(sampler=cfg.sampler, bounds=bounds).with_tokenizer(tokenizer)
+
+
+def _workspace(info: dict[str, Any]) -> dict:
+    """The `<loc>` bounds a dataset was written with (its info's templates.box_bounds)."""
+    return info["config"]["templates"]["box_bounds"]
 
 
 def load_dataset_tokenizer(directory: str | Path) -> Tokenizer:
@@ -116,14 +127,19 @@ def run_pretrain(cfg: PretrainConfig) -> dict[str, float]:
     """Train (or resume) the model; return the final metrics."""
     tokenizer = load_dataset_tokenizer(cfg.data[0])
     infos = [dataset_info(d) for d in cfg.data]
-    for d in cfg.data[1:]:
+    for d, info in zip(cfg.data[1:], infos[1:], strict=True):
         other = load_dataset_tokenizer(d)
         if other.to_bytes() != tokenizer.to_bytes():
             raise ValueError(
                 f"{d}: its tokenizer differs from {cfg.data[0]}'s; datasets trained together must "
                 "share one (generate them with the same tokenizer or retokenise)"
             )
-    vcfg = model_config(cfg, tokenizer, infos[0])
+        if _workspace(info) != _workspace(infos[0]):
+            raise ValueError(
+                f"{d}: its workspace (templates.box_bounds) {_workspace(info)} differs from "
+                f"{cfg.data[0]}'s {_workspace(infos[0])}; datasets trained together must share one"
+            )
+    vcfg = model_config(cfg, tokenizer, infos[0]["features"], _workspace(infos[0]))
     mesh = sharding.make_mesh(cfg.mesh)
 
     def model_fn(rngs: nnx.Rngs):
@@ -141,7 +157,7 @@ def run_pretrain(cfg: PretrainConfig) -> dict[str, float]:
         "dataset_statistics": [info["statistics"] for info in infos],
         "dataset_features": infos[0]["features"],
         "action_bounds": infos[0]["config"]["templates"]["action_bounds"],
-        "box_bounds": infos[0]["config"]["templates"]["box_bounds"],
+        "box_bounds": _workspace(infos[0]),
     }
     return train(
         cfg.loop,
@@ -180,9 +196,13 @@ def run_config(run: dict[str, Any]) -> PretrainConfig:
 
 def run_model_config(run_assets: dict[str, Any], tokenizer: Tokenizer) -> vla_lib.VLAConfig:
     """The VLAConfig of a pretraining run from its checkpoint assets (its stored config and the
-    dataset features it trained on)."""
-    info = {"features": run_assets["dataset_features"]}
-    return model_config(run_config(run_assets["config"]), tokenizer, info)
+    dataset features and workspace it trained on)."""
+    return model_config(
+        run_config(run_assets["config"]),
+        tokenizer,
+        run_assets["dataset_features"],
+        run_assets["box_bounds"],
+    )
 
 
 def model_from_checkpoint(workdir: str | Path, step: int | None = None):
