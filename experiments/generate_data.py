@@ -3,10 +3,13 @@
     python -m experiments.generate_data --config generate_debug              # a few minutes on CPU
     python -m experiments.generate_data --config generate_calvin --out DIR --episodes 4096 --seed 0
     python -m experiments.generate_data --config generate_calvin --out DIR --resume   # continue
+    python -m experiments.generate_data --config generate_rlbench --out DIR2 --tokenizer-from DIR
 
 Writes ArrayRecord shards, `manifest.json` (finished shards), `dataset_info.json` and a
-SentencePiece tokenizer trained on the training text into `--out`. Reruns with the same config and
-seed give the same bytes; an interrupted run continues with `--resume`.
+SentencePiece tokenizer into `--out`: trained on the training text, or with `--tokenizer-from
+DIR` the tokenizer of the dataset in DIR (so that the two can be trained on together; it must
+cover this dataset's text). Reruns with the same config and seed give the same bytes; an
+interrupted run continues with `--resume`.
 """
 
 from vla3d_jax import configs

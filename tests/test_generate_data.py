@@ -4,6 +4,7 @@ is compiled for the whole module (the recorder is shared per config)."""
 
 import dataclasses
 import json
+import shutil
 
 import jax
 import numpy as np
@@ -15,7 +16,7 @@ from vla3d_jax.data import generate as gen
 from vla3d_jax.data import shards
 from vla3d_jax.data.pipeline import Loader, LoaderConfig, dataset_info, family_rows
 from vla3d_jax.sharding import MeshConfig, make_mesh
-from vla3d_jax.tokenizer import Tokenizer
+from vla3d_jax.tokenizer import Tokenizer, TokenizerConfig
 from vla3d_jax.tokens import BoxBounds, parse_box
 
 
@@ -230,3 +231,25 @@ def test_clouds_and_boxes_must_share_one_workspace():
     other = dataclasses.replace(gen.GenerateConfig().annotate, bounds=BoxBounds())
     with pytest.raises(ValueError, match="annotate.bounds and templates.box_bounds must be"):
         dataclasses.replace(gen.GenerateConfig(), annotate=other)
+
+
+def test_a_dataset_can_reuse_another_datasets_tokenizer(first, tmp_path):
+    out, info = first
+    files = {split: list(names) for split, names in info["shards"].items()}
+    copy = tmp_path / "copy"
+    copy.mkdir()
+    for names in files.values():
+        for name in names:
+            shutil.copy(out / name, copy / name)
+    cfg = dataclasses.replace(gen.GenerateConfig(), tokenizer_from=str(out))
+    reused = gen._tokenizer(cfg, copy, files)
+    assert reused.to_bytes() == Tokenizer.load(copy / "tokenizer").to_bytes()
+    assert reused.to_bytes() == Tokenizer.load(out / "tokenizer").to_bytes()
+    # A vocabulary without the pieces of this text is refused, naming the text.
+    poor = tmp_path / "poor"
+    TokenizerConfig(hard_vocab_limit=False).train(["a a a", "b a"], poor / "tokenizer")
+    cfg = dataclasses.replace(cfg, tokenizer_from=str(poor))
+    with pytest.raises(ValueError, match="its tokenizer has no pieces for part of the train text"):
+        gen._tokenizer(cfg, copy, files)
+    with pytest.raises(FileNotFoundError, match="no tokenizer/ directory"):
+        gen._tokenizer(dataclasses.replace(cfg, tokenizer_from=str(tmp_path)), copy, files)

@@ -25,6 +25,7 @@ import itertools
 import json
 import logging
 import os
+import string
 from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, Literal
@@ -54,6 +55,10 @@ class TokenizerConfig:
     # False lets a corpus too small for vocab_size give fewer pieces; models read the real size
     # from Tokenizer.vocab_size, never from this config.
     hard_vocab_limit: bool = True
+    # Characters every vocabulary keeps as pieces, seen in the corpus or not, so that the
+    # tokenizer of one sim suite's dataset also spells the other's words (`generate_data
+    # --tokenizer-from`) instead of mapping a letter it never saw to the unknown piece.
+    required_chars: str = string.ascii_lowercase
 
     def __post_init__(self):
         floor = len(special_tokens()) + self.t5_extra_ids + 3  # + pad, eos, unk
@@ -73,6 +78,7 @@ class TokenizerConfig:
             self.vocab_size,
             t5_extra_ids=self.t5_extra_ids,
             hard_vocab_limit=self.hard_vocab_limit,
+            required_chars=self.required_chars,
         )
 
 

@@ -33,7 +33,7 @@ from vla3d_jax.data.sim import (
 )
 from vla3d_jax.data.templates import FAMILIES, Annotator, TemplateConfig
 from vla3d_jax.runtime import prepare_run_dir, write_json
-from vla3d_jax.tokenizer import TokenizerConfig
+from vla3d_jax.tokenizer import Tokenizer, TokenizerConfig
 
 GENERATOR_VERSION = "vla3d-jax-sim-1"
 SPLITS = ("train", "val")
@@ -56,6 +56,10 @@ class GenerateConfig:
         action_bounds=SIM_ACTION_BOUNDS, box_bounds=SIM_WORKSPACE
     )
     tokenizer: TokenizerConfig = TokenizerConfig(hard_vocab_limit=False)
+    # A generated dataset whose tokenizer this one reuses instead of training its own, so that
+    # the two can be trained on together (one model reads one vocabulary); its pieces must
+    # encode every text of this dataset without an unknown piece. Empty: train one here.
+    tokenizer_from: str = ""
     resume: bool = False  # continue an interrupted run in `out`
     overwrite: bool = False  # delete `out` first
     # Threads that annotate and encode a batch's episodes (any number gives the same bytes).
@@ -196,6 +200,29 @@ def _corpus(out: Path, files: list[str]):
             yield meta["answer"]
 
 
+def _tokenizer(cfg: GenerateConfig, out: Path, files: dict[str, list[str]]) -> Tokenizer:
+    """Train the tokenizer on the training text, or reuse `cfg.tokenizer_from`'s after checking
+    that it covers the text of every split; either way it is saved in `out/tokenizer`."""
+    if not cfg.tokenizer_from:
+        return cfg.tokenizer.train(_corpus(out, files["train"]), out / "tokenizer")
+    source = Path(cfg.tokenizer_from) / "tokenizer"
+    if not source.is_dir():
+        raise FileNotFoundError(
+            f"GenerateConfig.tokenizer_from={cfg.tokenizer_from!r}: no tokenizer/ directory there"
+        )
+    tokenizer = Tokenizer.load(source)
+    for split in SPLITS:
+        for text in _corpus(out, files.get(split, [])):
+            if tokenizer.unk_id in tokenizer.encode(text, add_eos=False):
+                raise ValueError(
+                    f"GenerateConfig.tokenizer_from={cfg.tokenizer_from!r}: its tokenizer has no "
+                    f"pieces for part of the {split} text {text!r} of {out}; generate the dataset "
+                    "with the larger vocabulary first and reuse its tokenizer here"
+                )
+    tokenizer.save(out / "tokenizer")
+    return tokenizer
+
+
 def _finish(cfg: GenerateConfig, recorder: Recorder, out: Path, manifest: dict) -> dict[str, Any]:
     """Write dataset_info.json (and the tokenizer trained on the training text)."""
     entries = sorted(manifest["shards"], key=lambda x: x["batch"])
@@ -217,7 +244,7 @@ def _finish(cfg: GenerateConfig, recorder: Recorder, out: Path, manifest: dict) 
 
     if not files["train"]:
         raise RuntimeError(f"{out}: no training episodes were kept; see the counts in the manifest")
-    tokenizer = cfg.tokenizer.train(_corpus(out, files["train"]), out / "tokenizer")
+    tokenizer = _tokenizer(cfg, out, files)
     h, w = cfg.record.image_size
     info = {
         "generator": GENERATOR_VERSION,

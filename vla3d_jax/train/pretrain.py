@@ -132,7 +132,7 @@ def run_pretrain(cfg: PretrainConfig) -> dict[str, float]:
         if other.to_bytes() != tokenizer.to_bytes():
             raise ValueError(
                 f"{d}: its tokenizer differs from {cfg.data[0]}'s; datasets trained together must "
-                "share one (generate them with the same tokenizer or retokenise)"
+                "share one (generate the others with --tokenizer-from FIRST_DATASET)"
             )
         if _workspace(info) != _workspace(infos[0]):
             raise ValueError(
