@@ -55,10 +55,10 @@ class TokenizerConfig:
     # False lets a corpus too small for vocab_size give fewer pieces; models read the real size
     # from Tokenizer.vocab_size, never from this config.
     hard_vocab_limit: bool = True
-    # Characters every vocabulary keeps as pieces, seen in the corpus or not, so that the
-    # tokenizer of one sim suite's dataset also spells the other's words (`generate_data
-    # --tokenizer-from`) instead of mapping a letter it never saw to the unknown piece.
-    required_chars: str = string.ascii_lowercase
+    # Characters every vocabulary keeps as pieces, seen in the corpus or not (printable ASCII),
+    # so that the tokenizer of one sim suite's dataset also spells the other's text
+    # (`generate_data --tokenizer-from`) instead of mapping a character it never saw to unk.
+    required_chars: str = string.ascii_letters + string.digits + string.punctuation
 
     def __post_init__(self):
         floor = len(special_tokens()) + self.t5_extra_ids + 3  # + pad, eos, unk
