@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The alignment stage's GPU results (the world-model issue) in one session of about 25 minutes
+# The alignment stage's GPU results (the world-model issue) in one session of about 20 minutes
 # on one H100 or H200: a CALVIN-like and an RLBench-like dataset (one tokenizer), then the LLM
 # and the three diffusion stages on both, sharing the GPU; then the alignment run, its
 # text-conditioning ablation and the LLM's offline evaluation; then the goal tables and the
@@ -28,38 +28,38 @@ if [ ! -f data/rlbench/dataset_info.json ]; then
   echo "== data/rlbench missing: every stage trains on data/calvin alone" | tee -a "$OUT/jobs.txt"
 fi
 
-# Phase 1, about 8 minutes: the four source runs at once (each in its own process).
+# Phase 1, about 6.5 minutes: the four source runs at once (each in its own process).
 job pretrain_small 600 python -m experiments.pretrain --config pretrain_small --data "${DATA[@]}" \
-  --workdir runs/pretrain_small --overwrite --loader.workers 4 --loop.max-minutes 7 \
+  --workdir runs/pretrain_small --overwrite --loader.workers 4 --loop.max-minutes 5.5 \
   --optimizer.total-steps 6000 --loop.num-steps 6000 --loop.eval-every 3000 \
   --loop.checkpoint-every 3000 &
 (
   job diffusion_vae 300 python -m experiments.train_diffusion --config diffusion_vae_small \
-    --data "${DATA[@]}" --overwrite --loop.max-minutes 2.5 --optimizer.total-steps 1500 \
+    --data "${DATA[@]}" --overwrite --loop.max-minutes 2 --optimizer.total-steps 1500 \
     --loop.num-steps 1500 --loop.eval-every 1500 --loop.checkpoint-every 1500
   job diffusion_rgbd 420 python -m experiments.train_diffusion --config diffusion_rgbd_small \
-    --data "${DATA[@]}" --overwrite --loop.max-minutes 4 --optimizer.total-steps 2500 \
+    --data "${DATA[@]}" --overwrite --loop.max-minutes 3 --optimizer.total-steps 2500 \
     --loop.num-steps 2500 --loop.eval-every 2500 --loop.checkpoint-every 2500
 ) &
 job diffusion_point 600 python -m experiments.train_diffusion --config diffusion_point_small \
-  --data "${DATA[@]}" --overwrite --loop.max-minutes 7 --optimizer.total-steps 1500 \
+  --data "${DATA[@]}" --overwrite --loop.max-minutes 5.5 --optimizer.total-steps 1500 \
   --loop.num-steps 1500 --loop.eval-every 1500 --loop.checkpoint-every 1500 &
 wait
 
-# Phase 2, about 4 minutes: the alignment run, the "Instruct-P2P* / Point-E*" ablation
+# Phase 2, about 3.5 minutes: the alignment run, the "Instruct-P2P* / Point-E*" ablation
 # (diffusion on its own text conditioning) and the LLM's offline evaluation at once.
 job align_small 360 python -m experiments.align --config align_small --overwrite \
-  --loop.max-minutes 3 --optimizer.total-steps 1000 --loop.num-steps 1000 \
+  --loop.max-minutes 2.5 --optimizer.total-steps 1000 --loop.num-steps 1000 \
   --loop.eval-every 1000 --loop.checkpoint-every 1000 &
 job align_text 360 python -m experiments.align --config align_small --condition text \
-  --workdir runs/align_small_text --overwrite --loop.max-minutes 3 \
+  --workdir runs/align_small_text --overwrite --loop.max-minutes 2.5 \
   --optimizer.total-steps 1000 --loop.num-steps 1000 --loop.eval-every 1000 \
   --loop.checkpoint-every 1000 &
 job offline_llm 360 python -m experiments.evaluate --suite offline \
   --checkpoint runs/pretrain_small --out "$OUT/offline_llm" --overwrite &
 wait
 
-# Phase 3, about 5 minutes, at once: the goal and localisation tables of both alignment runs
+# Phase 3, about 4 minutes, at once: the goal and localisation tables of both alignment runs
 # (per suite), and the closed loops with and without the imagined goal (the world model samples
 # both goals at every call of the imagined-goal policy).
 for d in "${DATA[@]}"; do
