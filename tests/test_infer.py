@@ -11,6 +11,7 @@ import tyro
 
 from experiments import world_model as wm_exp
 from vla3d_jax import tokens as tk
+from vla3d_jax.data.sim import SIM_WORKSPACE
 from vla3d_jax.eval.rollout import PolicyInput
 from vla3d_jax.export.world_model import input_specs, load_exported_world_model
 from vla3d_jax.infer import WorldModel, WorldModelConfig, ground, split_instruction
@@ -132,8 +133,11 @@ def test_goal_prompts_follow_the_goal_box_mode(world):
         grounded = decode(world.goal_prompts([text], [[box]])["pcd_goal"][0])[0]
     finally:
         world.goal_boxes = mode
-    (obj,) = tk.parse_objects(grounded.split("Instruction: ")[1]).unwrap()
-    np.testing.assert_allclose(obj.box, box, atol=0.004)  # the given box, not the text's
+    (obj,) = tk.parse_objects(grounded.split("Instruction: ")[1], world.box_bounds).unwrap()
+    # The given box (quantised over the dataset's workspace, bins of at most 5.5 mm), not the
+    # text's.
+    assert world.box_bounds == SIM_WORKSPACE
+    np.testing.assert_allclose(obj.box, box, atol=0.003)
 
 
 def test_text_conditioned_imagine_traces(world):

@@ -204,6 +204,9 @@ register(
         data=("data/debug",),
         workdir="runs/pretrain_debug",
         model="debug",
+        # The small runs' head, at a debug size, so the debug pipeline (and CI) runs the
+        # alignment stage and the world model on an LLM that has one.
+        recon=SceneReconConfig(weight=1.0, bins=8, width=32, num_heads=2),
         loader=LoaderConfig(batch_size=8, goal_fields=False, read_threads=1),
         optimizer=OptimizerConfig(peak_lr=3e-3, warmup_steps=5, total_steps=40),
         loop=LoopConfig(
