@@ -168,5 +168,24 @@ def test_rollout_policy_wiring(world):
         inp = PolicyInput(obs, ids, np.zeros(b, np.int32), np.ones(b, bool), np.ones(b, bool),
                           np.zeros(b, np.int32))  # fmt: skip
         params = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), world.params)
-        actions, _ = jax.eval_shape(policy.act, params, (), inp, jax.random.key(0))
+        keys = jax.random.split(jax.random.key(0), b)  # one per world, as the engine passes
+        actions, _ = jax.eval_shape(policy.act, params, (), inp, keys)
         assert actions.shape == (b, 2, 7)
+
+
+def test_closed_loop_runs_with_the_world_model_policy(world_model_runs, tmp_path):
+    """The world model as the policy of a real CALVIN-like rollout (not only traced): the engine
+    hands it one key per world, and both goal modes act through the compiled loop."""
+    from experiments import evaluate
+
+    for imagine in ("--imagine-goal", "--no-imagine-goal"):
+        args = ["--suite", "calvin", "--policy", "world_model", "--chains", "2", "--length", "1",
+                "--steps", "20", "--strips", "0", "--checkpoint", str(world_model_runs / "align"),
+                "--out", str(tmp_path / imagine), imagine,
+                "--world-model.max-prompt-tokens", "128",  # the tiny corpus spells unseen tasks
+                *[a.replace("--loop.", "--world-model.") for a in LOOP_ARGS]]  # fmt: skip
+        result = evaluate.main(tyro.cli(evaluate.Evaluate, args=args))
+        summary = result["summary"]
+        assert summary["chains"] == 2 and summary["diverged"] == 0
+        assert sum(t["attempts"] for t in summary["tasks"].values()) == 2
+        assert result["card"]["policy"].startswith("world-model")

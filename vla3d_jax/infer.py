@@ -464,7 +464,9 @@ class WorldModel(LoopHost):
             part = [ids[:, i * length : (i + 1) * length] for i in range(len(families))]
             scene = scene_of(inp.obs)
             if imagine_goal:
-                seed = jax.random.randint(rng, (), 0, np.iinfo(np.int32).max)
+                # The engine passes one key per world; the goal samplers draw the batch's
+                # noise from one seed, taken from the first world's key.
+                seed = jax.random.randint(rng[0], (), 0, np.iinfo(np.int32).max)
                 img, pcd, prompt = part
                 goal = steps["imagine"](params, scene, img, img != pad, pcd, pcd != pad, seed)
                 out = steps["act_goal"](params, scene, goal["goal_scene"], prompt, prompt != pad)
