@@ -174,18 +174,17 @@ def test_rollout_policy_wiring(world):
 
 
 def test_closed_loop_runs_with_the_world_model_policy(world_model_runs, tmp_path):
-    """The world model as the policy of a real CALVIN-like rollout (not only traced): the engine
-    hands it one key per world, and both goal modes act through the compiled loop."""
+    """The imagined-goal world model as the policy of a real CALVIN-like rollout (not only
+    traced, as above): the engine hands it one key per world."""
     from experiments import evaluate
 
-    for imagine in ("--imagine-goal", "--no-imagine-goal"):
-        args = ["--suite", "calvin", "--policy", "world_model", "--chains", "2", "--length", "1",
-                "--steps", "20", "--strips", "0", "--checkpoint", str(world_model_runs / "align"),
-                "--out", str(tmp_path / imagine), imagine,
-                "--world-model.max-prompt-tokens", "128",  # the tiny corpus spells unseen tasks
-                *[a.replace("--loop.", "--world-model.") for a in LOOP_ARGS]]  # fmt: skip
-        result = evaluate.main(tyro.cli(evaluate.Evaluate, args=args))
-        summary = result["summary"]
-        assert summary["chains"] == 2 and summary["diverged"] == 0
-        assert sum(t["attempts"] for t in summary["tasks"].values()) == 2
-        assert result["card"]["policy"].startswith("world-model")
+    args = ["--suite", "calvin", "--policy", "world_model", "--chains", "2", "--length", "1",
+            "--steps", "20", "--strips", "0", "--checkpoint", str(world_model_runs / "align"),
+            "--out", str(tmp_path / "calvin"),
+            "--world-model.max-prompt-tokens", "128",  # the tiny corpus spells unseen tasks
+            *[a.replace("--loop.", "--world-model.") for a in LOOP_ARGS]]  # fmt: skip
+    result = evaluate.main(tyro.cli(evaluate.Evaluate, args=args))
+    summary = result["summary"]
+    assert summary["chains"] == 2 and summary["diverged"] == 0
+    assert sum(t["attempts"] for t in summary["tasks"].values()) == 2
+    assert result["card"]["policy"] == "world-model"

@@ -27,6 +27,7 @@ from vla3d_jax import tokens as tk
 from vla3d_jax.models import freeze, lora
 from vla3d_jax.models import vla as vla_lib
 from vla3d_jax.models.projector import IMAGE, MODALITIES, PCD, ProjectorConfig, goal_span
+from vla3d_jax.models.scene_recon import SceneReconConfig
 from vla3d_jax.models.t5 import shift_right
 from vla3d_jax.train import weights
 from vla3d_jax.train.optimizer import Optimizer, OptimizerConfig, make_optimizer
@@ -188,7 +189,10 @@ def build(
 ) -> AlignedVLA:
     """The joint model, freshly initialised: the VLA of `vcfg`, a projector, the goal models of
     the configs `rgbd` (`RGBDGoalConfig`) and `point` (`PointGoalConfig`) with LoRA adapters
-    (rank 0: none). Load pretrained weights with `load_pretrained`."""
+    (rank 0: none). Load pretrained weights with `load_pretrained`. The LLM's scene
+    reconstruction head, a pretraining objective that no part of this stage reads, is left out
+    (it would be a frozen head of untrained weights)."""
+    vcfg = dataclasses.replace(vcfg, recon=SceneReconConfig())
     rgbd_model, point_model = rgbd.create(rngs), point.create(rngs)
     if lora_rank:
         lora.apply(rgbd_model.unet, tuple(unet_targets), lora_rank, lora_alpha, rngs)
