@@ -224,7 +224,7 @@ def _tokenizer(cfg: GenerateConfig, out: Path, files: dict[str, list[str]]) -> T
 
 
 def _finish(cfg: GenerateConfig, recorder: Recorder, out: Path, manifest: dict) -> dict[str, Any]:
-    """Write dataset_info.json (and the tokenizer trained on the training text)."""
+    """Write dataset_info.json (and the tokenizer, see `_tokenizer`)."""
     entries = sorted(manifest["shards"], key=lambda x: x["batch"])
     files = {s: [e["files"][s]["file"] for e in entries if s in e["files"]] for s in SPLITS}
     # Each shard's record families, in the order of `files`; absent when any shard was written

@@ -196,12 +196,14 @@ def run_config(run: dict[str, Any]) -> PretrainConfig:
 
 def run_model_config(run_assets: dict[str, Any], tokenizer: Tokenizer) -> vla_lib.VLAConfig:
     """The VLAConfig of a pretraining run from its checkpoint assets (its stored config and the
-    dataset features and workspace it trained on)."""
+    dataset features and workspace it trained on). Alignment runs saved before they copied the
+    workspace into their "llm" assets trained on data of the generic `BoxBounds()`."""
+    generic = json.loads(json.dumps(dataclasses.asdict(BoxBounds())))
     return model_config(
         run_config(run_assets["config"]),
         tokenizer,
         run_assets["dataset_features"],
-        run_assets["box_bounds"],
+        run_assets.get("box_bounds", generic),
     )
 
 
