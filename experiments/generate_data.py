@@ -27,6 +27,14 @@ def main(argv: list[str] | None = None) -> dict:
         f"{ep.get('diverged', 0)} diverged) -> {info['num_records']} records; "
         f"{len(info['tasks'])} tasks, families {info['families']}"
     )
+    clipped = info.get("clipped", {})
+    if any(clipped.values()):
+        print(
+            f"warning: the bounds cut {clipped.get('action_steps', 0)} action steps (targets "
+            f"outside --templates.action-bounds) and {clipped.get('boxes_at_bounds', 0)} object "
+            "boxes (objects reaching past the workspace, --annotate.bounds); see 'clipped' in "
+            "dataset_info.json"
+        )
     return info
 
 

@@ -35,6 +35,8 @@ def test_generates_a_dataset(first):
     assert info["tasks"] == {"open_drawer": 2, "turn_on_led": 2}
     assert sum(info["num_records"].values()) == sum(info["families"].values()) > 0
     assert set(info["families"]) == set(gen.FAMILIES)
+    # The sim workspace and action bounds hold the whole table: nothing is cut.
+    assert info["clipped"] == {"action_steps": 0, "boxes_at_bounds": 0}
     stats = info["statistics"]["actions"]
     assert len(stats["mean"]) == 7 and 0.0 <= stats["mean"][6] <= 1.0
     assert (out / "tokenizer").is_dir() and (out / shards.MANIFEST).exists()
@@ -245,11 +247,33 @@ def test_a_dataset_can_reuse_another_datasets_tokenizer(first, tmp_path):
     reused = gen._tokenizer(cfg, copy, files)
     assert reused.to_bytes() == Tokenizer.load(copy / "tokenizer").to_bytes()
     assert reused.to_bytes() == Tokenizer.load(out / "tokenizer").to_bytes()
-    # A vocabulary without the pieces of this text is refused, naming the text.
+    # A vocabulary without the pieces of this text is refused, naming the text (every
+    # tokenizer trained with the default config holds printable ASCII, this one does not).
     poor = tmp_path / "poor"
-    TokenizerConfig(hard_vocab_limit=False).train(["a a a", "b a"], poor / "tokenizer")
+    TokenizerConfig(hard_vocab_limit=False, required_chars="").train(
+        ["a a", "b a"], poor / "tokenizer"
+    )
     cfg = dataclasses.replace(cfg, tokenizer_from=str(poor))
     with pytest.raises(ValueError, match="its tokenizer has no pieces for part of the train text"):
         gen._tokenizer(cfg, copy, files)
     with pytest.raises(FileNotFoundError, match="no tokenizer/ directory"):
         gen._tokenizer(dataclasses.replace(cfg, tokenizer_from=str(tmp_path)), copy, files)
+
+
+def test_clipped_counts_name_what_the_bounds_cut():
+    bounds, actions_b = BoxBounds(), gen.SIM_ACTION_BOUNDS
+    actions = np.zeros((4, 7), np.float32)
+    actions[:, :3] = [[0.2, 0.0, 0.1], [0.95, 0.0, 0.1], [0.2, -0.8, 0.1], [0.2, 0.0, 0.5]]
+    boxes = np.array(
+        [
+            [
+                [0.1, 0.1, 0.0, 0.2, 0.2, 0.1],
+                [0.4, 0.1, 0.0, 0.5, 0.2, 0.1],
+            ],  # on the floor; at x hi
+            [[0.1, 0.1, 0.0, 0.2, 0.2, 0.1], [0.6, 0.1, 0.0, 0.7, 0.2, 0.1]],  # the second unseen
+        ],
+        np.float32,
+    )
+    present = np.array([[True, True], [True, False]])
+    got = gen.clipped_counts(actions, boxes, present, actions_b, bounds)
+    assert got == {"action_steps": 2, "boxes_at_bounds": 1}

@@ -14,6 +14,7 @@ from vla3d_jax.tokenizer import (
     META_FILE,
     MODEL_FILE,
     Tokenizer,
+    TokenizerConfig,
     extend_tokenizer,
     t5_sentinels,
     train_tokenizer,
@@ -237,3 +238,14 @@ def test_extend_refuses_a_clashing_piece(tmp_path):
     (tmp_path / "junk.model").write_bytes(b"\xff\xfe junk")
     with pytest.raises(ValueError, match=r"junk\.model: not a SentencePiece model"):
         extend_tokenizer(tmp_path / "junk.model", None)
+
+
+def test_every_vocabulary_keeps_printable_ascii():
+    """Characters the corpus never shows still encode (so one dataset's tokenizer can spell
+    another's text), unless the config asks for none."""
+    corpus = ["pick up the red block", "open the drawer"] * 10
+    unseen = "Azure? Quick: 7 jumps!"
+    tok = TokenizerConfig(hard_vocab_limit=False).train(corpus, None)
+    assert tok.unk_id not in tok.encode(unseen) and tok.decode(tok.encode(unseen)) == unseen
+    bare = TokenizerConfig(hard_vocab_limit=False, required_chars="").train(corpus, None)
+    assert bare.unk_id in bare.encode(unseen)

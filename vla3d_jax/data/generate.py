@@ -34,6 +34,7 @@ from vla3d_jax.data.sim import (
 from vla3d_jax.data.templates import FAMILIES, Annotator, TemplateConfig
 from vla3d_jax.runtime import prepare_run_dir, write_json
 from vla3d_jax.tokenizer import Tokenizer, TokenizerConfig
+from vla3d_jax.tokens import ActionBounds, BoxBounds
 
 GENERATOR_VERSION = "vla3d-jax-sim-1"
 SPLITS = ("train", "val")
@@ -136,16 +137,42 @@ def _span(cfg: GenerateConfig, b: int) -> list[int]:
     return [b * e, min((b + 1) * e, cfg.episodes)]
 
 
+def clipped_counts(
+    actions: np.ndarray,
+    boxes: np.ndarray,
+    present: np.ndarray,
+    action_bounds: ActionBounds,
+    workspace: BoxBounds,
+    tol: float = 1e-3,
+) -> dict[str, int]:
+    """What the bounds cut in one episode, counted instead of passed over: `action_steps`, the
+    steps whose end-effector target (`actions[:, :3]`) lies outside the action bounds (their
+    tokens clip to the edge bins); `boxes_at_bounds`, the present object boxes (`boxes[present]`)
+    that reach a face of the workspace other than its floor, the table plane (the object goes on
+    past it, and its box holds only the inside part)."""
+    pos = np.asarray(actions)[:, :3]
+    lo, hi = np.asarray(action_bounds.xyz_lo), np.asarray(action_bounds.xyz_hi)
+    steps = np.any((pos < lo) | (pos > hi), axis=1)
+    seen = np.asarray(boxes)[np.asarray(present)]  # [n, 6]
+    w_lo, w_hi = np.asarray(workspace.lo), np.asarray(workspace.hi)
+    at = np.any(seen[:, :2] <= w_lo[:2] + tol, axis=1) | np.any(seen[:, 3:] >= w_hi - tol, axis=1)
+    return {"action_steps": int(steps.sum()), "boxes_at_bounds": int(at.sum())}
+
+
 def _episode_records(
     cfg: GenerateConfig, annotator: Annotator, ep: Episode
-) -> tuple[str, list[bytes], list[str]]:
-    """Annotate one episode and encode its samples -> (split, records, their families)."""
+) -> tuple[str, list[bytes], list[str], dict[str, int]]:
+    """Annotate one episode and encode its samples -> (split, records, their families, what
+    the bounds cut: `clipped_counts`)."""
     index = int(ep.metadata["index"])
     ann = annotate(ep, cfg.annotate, seed=(cfg.seed * 1_000_003 + index) % (1 << 31))
     split = split_of(index, cfg.val_fraction)
     samples = annotator.samples(ep, ann, cfg.seed)
     records = [shards.encode_sample(ep, ann, s, split) for s in samples]
-    return split, records, [s.family for s in samples]
+    clipped = clipped_counts(
+        ep.actions, ann.boxes, ann.box_present, cfg.templates.action_bounds, cfg.annotate.bounds
+    )
+    return split, records, [s.family for s in samples], clipped
 
 
 def _batch(
@@ -159,13 +186,15 @@ def _batch(
     tasks: dict[str, int] = {}
     families: dict[str, int] = {}
     kept: dict[str, list[Episode]] = {s: [] for s in SPLITS}
+    clipped = {"action_steps": 0, "boxes_at_bounds": 0}
     # Episodes are annotated and encoded by a thread pool (the PNG encoder and the jitted
     # annotation release the GIL) and collected in index order, so the bytes do not depend on
     # the number of threads.
     work = functools.partial(_episode_records, cfg, annotator)
     with ThreadPoolExecutor(cfg.host_threads) as pool:
-        for ep, (split, recs, fams) in zip(episodes, pool.map(work, episodes), strict=True):
+        for ep, (split, recs, fams, clip) in zip(episodes, pool.map(work, episodes), strict=True):
             records[split].extend(recs)
+            clipped = {k: clipped[k] + clip[k] for k in clipped}
             record_families[split].extend(fams)
             for family in fams:
                 families[family] = families.get(family, 0) + 1
@@ -186,6 +215,7 @@ def _batch(
         "episodes_per_split": {s: len(kept[s]) for s in SPLITS},
         "tasks": tasks,
         "families": families,
+        "clipped": clipped,
         # Normalisation statistics come from the training split only.
         "actions": _Moments.of(np.concatenate([ep.actions for ep in train])) if train else None,
         "proprio": _Moments.of(np.concatenate([ep.proprio for ep in train])) if train else None,
@@ -234,6 +264,11 @@ def _finish(cfg: GenerateConfig, recorder: Recorder, out: Path, manifest: dict) 
     }
     if any(part is None for parts in family_index.values() for part in parts):
         family_index = None
+    # What the bounds cut (`clipped_counts`), over every shard; absent when a shard was written
+    # before shards counted it.
+    clipped = None
+    if entries and all("clipped" in e for e in entries):
+        clipped = {k: sum(e["clipped"][k] for e in entries) for k in entries[0]["clipped"]}
 
     def total(key: str) -> dict[str, int]:
         out_: dict[str, int] = {}
@@ -261,6 +296,7 @@ def _finish(cfg: GenerateConfig, recorder: Recorder, out: Path, manifest: dict) 
         "episodes": total("counts") | {"per_split": total("episodes_per_split")},
         "tasks": total("tasks"),
         "families": total("families"),
+        **({"clipped": clipped} if clipped is not None else {}),
         "statistics": {
             "actions": _Moments.merge([e["actions"] for e in entries]),
             "proprio": _Moments.merge([e["proprio"] for e in entries]),
