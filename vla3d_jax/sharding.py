@@ -69,6 +69,11 @@ def devices_mesh(count: int) -> Mesh | None:
     return None if len(chosen) == 1 else make_mesh(MeshConfig(), chosen)
 
 
+def replicated(mesh: Mesh) -> NamedSharding:
+    """The sharding of a value every device holds whole (parameters outside FSDP, scalars)."""
+    return NamedSharding(mesh, P())
+
+
 def batch_sharding(mesh: Mesh) -> NamedSharding:
     """The sharding of every batch leaf: leading axis over all devices, other axes whole."""
     return NamedSharding(mesh, P(BATCH_AXES))

@@ -264,11 +264,6 @@ def _finish(cfg: GenerateConfig, recorder: Recorder, out: Path, manifest: dict) 
     }
     if any(part is None for parts in family_index.values() for part in parts):
         family_index = None
-    # What the bounds cut (`clipped_counts`), over every shard; absent when a shard was written
-    # before shards counted it.
-    clipped = None
-    if entries and all("clipped" in e for e in entries):
-        clipped = {k: sum(e["clipped"][k] for e in entries) for k in entries[0]["clipped"]}
 
     def total(key: str) -> dict[str, int]:
         out_: dict[str, int] = {}
@@ -296,7 +291,9 @@ def _finish(cfg: GenerateConfig, recorder: Recorder, out: Path, manifest: dict) 
         "episodes": total("counts") | {"per_split": total("episodes_per_split")},
         "tasks": total("tasks"),
         "families": total("families"),
-        **({"clipped": clipped} if clipped is not None else {}),
+        # What the bounds cut (`clipped_counts`); absent when a shard was written before shards
+        # counted it.
+        **({"clipped": total("clipped")} if all("clipped" in e for e in entries) else {}),
         "statistics": {
             "actions": _Moments.merge([e["actions"] for e in entries]),
             "proprio": _Moments.merge([e["proprio"] for e in entries]),

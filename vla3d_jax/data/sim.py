@@ -29,7 +29,7 @@ SUITES = ("calvin", "rlbench")
 # table to the cabinet at x = 0.76): the controller's target box (`envs_mjx.control.ControlConfig`
 # workspace_low / workspace_high), so every object, fixture and reachable target lies inside it.
 # It is what `<loc>` bins, clouds, the 3D encoder's voxel coordinates and action positions cover.
-# The generic `BoxBounds()` (x and y in [-0.5, 0.5]) would clip the near row of blocks, the
+# The generic `BoxBounds()` (x and y in [-0.5, 0.5]) would clip the far row of blocks, the
 # sliding cabinet and the lightbulb, and spend half its x bins behind the robot.
 SIM_WORKSPACE = BoxBounds(lo=(-0.1, -0.7, 0.0), hi=(0.9, 0.7, 0.8))
 # Action bins for the sim scenes: positions over the workspace; the experts grasp top-down (roll

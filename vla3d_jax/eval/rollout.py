@@ -45,8 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
-from jax.sharding import Mesh, NamedSharding
-from jax.sharding import PartitionSpec as P
+from jax.sharding import Mesh
 
 from envs_mjx import camera as camlib
 from envs_mjx.control import euler_to_mat, rotation_error
@@ -286,7 +285,7 @@ class Engine:
                 )
             worlds = sharding.batch_sharding(self.mesh)
             state, tasks, keys = jax.device_put((state, tasks, keys), worlds)
-            params = jax.device_put(params, NamedSharding(self.mesh, P()))
+            params = jax.device_put(params, sharding.replicated(self.mesh))
         return self._program(params, state, tasks, keys, record)
 
     def frames(self, num_subtasks: int) -> int:

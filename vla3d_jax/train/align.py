@@ -32,7 +32,6 @@ from vla3d_jax.models import vla as vla_lib
 from vla3d_jax.models.projector import ProjectorConfig
 from vla3d_jax.sharding import MeshConfig
 from vla3d_jax.tokenizer import Tokenizer
-from vla3d_jax.tokens import BoxBounds
 from vla3d_jax.train import align_model, pretrain, weights
 from vla3d_jax.train import checkpoint as ckpt_lib
 from vla3d_jax.train.align_model import CONDITIONS, LossWeights
@@ -224,7 +223,7 @@ def run_align(cfg: AlignConfig) -> dict[str, float]:
             )
     infos = [dataset_info(d) for d in data]
     for d, info in zip(data, infos, strict=True):
-        if BoxBounds(**info["config"]["templates"]["box_bounds"]) != src.vcfg.encoder.bounds:
+        if pretrain.dataset_workspace(info) != src.vcfg.encoder.bounds:
             raise ValueError(
                 f"{d}: its workspace (templates.box_bounds) differs from the one the LLM "
                 f"checkpoint ({cfg.llm_workdir}) was trained on, {src.vcfg.encoder.bounds}"

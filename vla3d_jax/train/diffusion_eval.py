@@ -20,10 +20,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
-from jax.sharding import Mesh, NamedSharding
-from jax.sharding import PartitionSpec as P
+from jax.sharding import Mesh
 
-from vla3d_jax import geometry
+from vla3d_jax import geometry, sharding
 from vla3d_jax.eval import images as image_metrics
 from vla3d_jax.eval.points import chamfer_l1
 from vla3d_jax.models.diffusion import goal as goal_lib
@@ -153,7 +152,7 @@ def evaluate(
     """The held-out metrics of a model (e.g. from `model_from_checkpoint`) over the batches
     `batches()` yields, computed exactly as a training run reports them under `eval/`."""
     graphdef, params, rest = nnx.split(model, nnx.Param, ...)
-    replicated = NamedSharding(mesh, P())
+    replicated = sharding.replicated(mesh)
 
     def put(x):
         return jax.device_put(jnp.asarray(x), replicated)

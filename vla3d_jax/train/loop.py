@@ -23,8 +23,7 @@ import jax
 import numpy as np
 from flax import nnx
 from jax.experimental import multihost_utils
-from jax.sharding import Mesh, NamedSharding
-from jax.sharding import PartitionSpec as P
+from jax.sharding import Mesh
 
 from vla3d_jax import runtime, sharding
 from vla3d_jax.sharding import MeshConfig
@@ -204,7 +203,7 @@ def train(
         "optimizer": dataclasses.asdict(optimizer.cfg),
     }
 
-    replicated = NamedSharding(mesh, P())
+    replicated = sharding.replicated(mesh)
     # One key for model init, one that every step folds its index into; replicated arrays,
     # so they are valid jit arguments on every process of a multi-host run.
     init_rng, rng = jax.jit(

@@ -77,7 +77,7 @@ def compute_dtype(name: str) -> str:
 
 
 def model_config(
-    cfg: PretrainConfig, tokenizer: Tokenizer, features: dict[str, Any], box_bounds: dict
+    cfg: PretrainConfig, tokenizer: Tokenizer, features: dict[str, Any], box_bounds: BoxBounds
 ) -> vla_lib.VLAConfig:
     """The VLAConfig for the dataset's views and image size (`features` of its info), its
     workspace (`box_bounds`, the `<loc>` bounds, which the 3D encoder's voxel coordinates and
@@ -94,13 +94,12 @@ def model_config(
         recon=cfg.recon,
     )
     # No padded rows: free decoding could emit ids the tokenizer cannot decode.
-    bounds = BoxBounds(**box_bounds)
-    return base.with_encoder(sampler=cfg.sampler, bounds=bounds).with_tokenizer(tokenizer)
+    return base.with_encoder(sampler=cfg.sampler, bounds=box_bounds).with_tokenizer(tokenizer)
 
 
-def _workspace(info: dict[str, Any]) -> dict:
+def dataset_workspace(info: dict[str, Any]) -> BoxBounds:
     """The `<loc>` bounds a dataset was written with (its info's templates.box_bounds)."""
-    return info["config"]["templates"]["box_bounds"]
+    return BoxBounds(**info["config"]["templates"]["box_bounds"])
 
 
 def load_dataset_tokenizer(directory: str | Path) -> Tokenizer:
@@ -127,6 +126,7 @@ def run_pretrain(cfg: PretrainConfig) -> dict[str, float]:
     """Train (or resume) the model; return the final metrics."""
     tokenizer = load_dataset_tokenizer(cfg.data[0])
     infos = [dataset_info(d) for d in cfg.data]
+    workspace = dataset_workspace(infos[0])
     for d, info in zip(cfg.data[1:], infos[1:], strict=True):
         other = load_dataset_tokenizer(d)
         if other.to_bytes() != tokenizer.to_bytes():
@@ -134,12 +134,12 @@ def run_pretrain(cfg: PretrainConfig) -> dict[str, float]:
                 f"{d}: its tokenizer differs from {cfg.data[0]}'s; datasets trained together must "
                 "share one (generate the others with --tokenizer-from FIRST_DATASET)"
             )
-        if _workspace(info) != _workspace(infos[0]):
+        if dataset_workspace(info) != workspace:
             raise ValueError(
-                f"{d}: its workspace (templates.box_bounds) {_workspace(info)} differs from "
-                f"{cfg.data[0]}'s {_workspace(infos[0])}; datasets trained together must share one"
+                f"{d}: its workspace (templates.box_bounds) {dataset_workspace(info)} differs "
+                f"from {cfg.data[0]}'s {workspace}; datasets trained together must share one"
             )
-    vcfg = model_config(cfg, tokenizer, infos[0]["features"], _workspace(infos[0]))
+    vcfg = model_config(cfg, tokenizer, infos[0]["features"], workspace)
     mesh = sharding.make_mesh(cfg.mesh)
 
     def model_fn(rngs: nnx.Rngs):
@@ -157,7 +157,7 @@ def run_pretrain(cfg: PretrainConfig) -> dict[str, float]:
         "dataset_statistics": [info["statistics"] for info in infos],
         "dataset_features": infos[0]["features"],
         "action_bounds": infos[0]["config"]["templates"]["action_bounds"],
-        "box_bounds": _workspace(infos[0]),
+        "box_bounds": infos[0]["config"]["templates"]["box_bounds"],
     }
     return train(
         cfg.loop,
@@ -198,12 +198,10 @@ def run_model_config(run_assets: dict[str, Any], tokenizer: Tokenizer) -> vla_li
     """The VLAConfig of a pretraining run from its checkpoint assets (its stored config and the
     dataset features and workspace it trained on). Alignment runs saved before they copied the
     workspace into their "llm" assets trained on data of the generic `BoxBounds()`."""
-    generic = json.loads(json.dumps(dataclasses.asdict(BoxBounds())))
+    stored = run_assets.get("box_bounds")
+    bounds = BoxBounds() if stored is None else BoxBounds(**stored)
     return model_config(
-        run_config(run_assets["config"]),
-        tokenizer,
-        run_assets["dataset_features"],
-        run_assets.get("box_bounds", generic),
+        run_config(run_assets["config"]), tokenizer, run_assets["dataset_features"], bounds
     )
 
 

@@ -14,8 +14,7 @@ import jax
 import jax.numpy as jnp
 import optax
 from flax import nnx
-from jax.sharding import Mesh, NamedSharding
-from jax.sharding import PartitionSpec as P
+from jax.sharding import Mesh
 
 from vla3d_jax import sharding
 from vla3d_jax.train.optimizer import Optimizer
@@ -168,7 +167,7 @@ class TrainStep:
                 )
             return out, metrics
 
-        replicated = NamedSharding(mesh, P())
+        replicated = sharding.replicated(mesh)
         self.flat = jax.jit(
             flat_step,
             in_shardings=(shardings, sharding.batch_sharding(mesh), replicated),
@@ -212,7 +211,7 @@ def jit_eval_step(
 ) -> Callable[[TrainState, Batch, jax.Array], Metrics]:
     """`jax.jit` of an eval step (nothing donated) with the train step's shardings;
     `quick_compile` as for `jit_train_step`."""
-    replicated = NamedSharding(mesh, P())
+    replicated = sharding.replicated(mesh)
     return jax.jit(
         eval_step,
         in_shardings=(state_shardings, sharding.batch_sharding(mesh), replicated),
