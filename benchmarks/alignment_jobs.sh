@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
 # The alignment stage's GPU results (the world-model issue) in one session of about 20 minutes
-# on one H100 or H200: a CALVIN-like and an RLBench-like dataset (one tokenizer), then the LLM
-# and the three diffusion stages on both, sharing the GPU; then the alignment run, its
-# text-conditioning ablation and the LLM's offline evaluation; then the goal tables and the
-# closed loops of both suites with and without the imagined goal, all at once. Training stages
-# stop at a time limit (`--loop.max-minutes`, counted after the first compiled step; the last
-# step is evaluated and saved): the numbers are a first GPU table, not converged models.
+# on one H100 or H200: a CALVIN-like and an RLBench-like dataset (one tokenizer), then the LLM,
+# its 2D baseline and the three diffusion stages on both, sharing the GPU; then the alignment
+# run, its text-conditioning ablation and the LLMs' offline evaluations; then the goal tables and
+# the closed loops of both suites with and without the imagined goal, all at once. Training
+# stages stop at a time limit (`--loop.max-minutes`, counted after the first compiled step; the
+# last step is evaluated and saved): the numbers are a first GPU table, not converged models.
 #
 #     bash benchmarks/alignment_jobs.sh [OUT]      # default OUT: runs/alignment
 #
@@ -28,11 +28,16 @@ if [ ! -f data/rlbench/dataset_info.json ]; then
   echo "== data/rlbench missing: every stage trains on data/calvin alone" | tee -a "$OUT/jobs.txt"
 fi
 
-# Phase 1, about 6.5 minutes: the four source runs at once (each in its own process).
+# Phase 1, about 6.5 minutes: the four source runs and the LLM's 2D baseline (the backbone
+# issue's 3D-vs-2D comparison, trained beside it on the same data) at once.
 job pretrain_small 600 python -m experiments.pretrain --config pretrain_small --data "${DATA[@]}" \
   --workdir runs/pretrain_small --overwrite --loader.workers 4 --loop.max-minutes 5.5 \
   --optimizer.total-steps 6000 --loop.num-steps 6000 --loop.eval-every 3000 \
   --loop.checkpoint-every 3000 &
+job pretrain_small_2d 600 python -m experiments.pretrain --config pretrain_small_2d \
+  --data "${DATA[@]}" --workdir runs/pretrain_small_2d --overwrite --loader.workers 4 \
+  --loop.max-minutes 5.5 --optimizer.total-steps 6000 --loop.num-steps 6000 \
+  --loop.eval-every 3000 --loop.checkpoint-every 3000 &
 (
   job diffusion_vae 300 python -m experiments.train_diffusion --config diffusion_vae_small \
     --data "${DATA[@]}" --overwrite --loop.max-minutes 2 --optimizer.total-steps 1500 \
@@ -47,7 +52,7 @@ job diffusion_point 600 python -m experiments.train_diffusion --config diffusion
 wait
 
 # Phase 2, about 3.5 minutes: the alignment run, the "Instruct-P2P* / Point-E*" ablation
-# (diffusion on its own text conditioning) and the LLM's offline evaluation at once.
+# (diffusion on its own text conditioning) and both LLMs' offline evaluations at once.
 job align_small 360 python -m experiments.align --config align_small --overwrite \
   --loop.max-minutes 2.5 --optimizer.total-steps 1000 --loop.num-steps 1000 \
   --loop.eval-every 1000 --loop.checkpoint-every 1000 &
@@ -57,6 +62,8 @@ job align_text 360 python -m experiments.align --config align_small --condition 
   --loop.checkpoint-every 1000 &
 job offline_llm 360 python -m experiments.evaluate --suite offline \
   --checkpoint runs/pretrain_small --out "$OUT/offline_llm" --overwrite &
+job offline_llm_2d 360 python -m experiments.evaluate --suite offline \
+  --checkpoint runs/pretrain_small_2d --out "$OUT/offline_llm_2d" --overwrite &
 wait
 
 # Phase 3, about 4 minutes, at once: the goal and localisation tables of both alignment runs
