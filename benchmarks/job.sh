@@ -1,7 +1,7 @@
 # Sourced by the job scripts in this folder: `job NAME SECONDS COMMAND...` runs COMMAND under a
-# time limit (SIGINT first, so a training run saves its checkpoint), logs it to $OUT/NAME.log and
-# notes its exit status and seconds in $OUT/jobs.txt. With WANT set (" name1 name2 "), jobs not
-# named in it are skipped.
+# time limit (SIGINT first: a training run stops after the step in flight and saves it; SIGKILL
+# 90 s later), logs it to $OUT/NAME.log and notes its exit status and seconds in $OUT/jobs.txt.
+# With WANT set (" name1 name2 "), jobs not named in it are skipped.
 job() {
   local name=$1 limit=$2
   shift 2
@@ -9,6 +9,6 @@ job() {
   if [ -n "${want// /}" ] && [[ "$want" != *" $name "* ]]; then return; fi
   echo "== $name (limit ${limit}s): $*" | tee -a "$OUT/jobs.txt"
   local t0=$SECONDS
-  timeout --signal=INT --kill-after=20 "$limit" "$@" >"$OUT/$name.log" 2>&1
+  timeout --signal=INT --kill-after=90 "$limit" "$@" >"$OUT/$name.log" 2>&1
   echo "== $name: exit $?, $((SECONDS - t0)) s" | tee -a "$OUT/jobs.txt"
 }

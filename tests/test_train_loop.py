@@ -2,6 +2,7 @@
 non-finite stop and interruption, on the tiny regression model."""
 
 import json
+import signal
 import struct
 import threading
 
@@ -13,7 +14,7 @@ from flax import nnx
 from tensorboardX.proto import event_pb2
 from train_tiny import ArrayIterator, TinyConfig, loss_fn, tiny_optimizer_config
 
-from vla3d_jax import sharding
+from vla3d_jax import runtime, sharding
 from vla3d_jax.train import checkpoint, loop, metrics_log
 from vla3d_jax.train import state as state_lib
 from vla3d_jax.train.optimizer import make_optimizer
@@ -246,6 +247,41 @@ def test_interrupt_saves_a_checkpoint_and_resume_continues_exactly(tmp_path, mes
     assert checkpoint.Checkpointer(run / loop.CHECKPOINT_DIR).all_steps() == [3]
     _train(run, mesh, 4, resume=True)
     _assert_trees_equal(_params(run), _params(tmp_path / "straight"))
+
+
+def test_sigint_stops_after_the_step_checkpointed_and_resume_continues_exactly(tmp_path, mesh):
+    # Without prefetching, batch 3 is taken (and the signal sent) after step 3 is dispatched:
+    # the loop runs step 4 on it, then stops. The state of step 4 is saved, not lost in a
+    # donated call, and the resumed run matches the straight one.
+    _train(tmp_path / "straight", mesh, 6)
+    run, before = tmp_path / "interrupted", signal.getsignal(signal.SIGINT)
+    with pytest.raises(KeyboardInterrupt, match="stopped after step 4, checkpointed"):
+        _train(run, mesh, 6, it=ArrayIterator(sigint_at=3), checkpoint_every=10, prefetch=0)
+    assert checkpoint.Checkpointer(run / loop.CHECKPOINT_DIR).all_steps() == [4]
+    assert signal.getsignal(signal.SIGINT) is before
+    _train(run, mesh, 6, resume=True)
+    _assert_trees_equal(_params(run), _params(tmp_path / "straight"))
+
+
+def test_deferred_sigint_asks_once_then_interrupts():
+    before = signal.getsignal(signal.SIGINT)
+    with runtime.deferred_sigint() as stop:
+        assert not stop.requested
+        signal.raise_signal(signal.SIGINT)
+        assert stop.requested
+        with pytest.raises(KeyboardInterrupt):
+            signal.raise_signal(signal.SIGINT)
+    assert signal.getsignal(signal.SIGINT) is before
+    seen = []
+
+    def in_thread():
+        with runtime.deferred_sigint() as stop:
+            seen.append((stop.requested, signal.getsignal(signal.SIGINT)))
+
+    thread = threading.Thread(target=in_thread)
+    thread.start()
+    thread.join()
+    assert seen == [(False, before)]
 
 
 def test_checkpoints_keep_and_restore_params_only(tmp_path, mesh):

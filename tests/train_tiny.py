@@ -3,6 +3,7 @@ worker of the two-process test (`python tests/train_tiny.py WORKDIR OUT.npz`, wi
 `JAX_COORDINATOR_ADDRESS` / `JAX_NUM_PROCESSES` / `JAX_PROCESS_ID` environment set)."""
 
 import dataclasses
+import signal
 import sys
 
 import jax
@@ -44,8 +45,7 @@ class ArrayIterator:
     """Batch i is a pure function of (seed, i); this process yields its rows of the global batch.
 
     `nan_from` makes every batch from that index on hold NaN inputs; `interrupt_at` raises
-    KeyboardInterrupt when that batch is requested.
-    """
+    KeyboardInterrupt when that batch is requested and `sigint_at` sends the process a SIGINT."""
 
     def __init__(
         self,
@@ -56,6 +56,7 @@ class ArrayIterator:
         process_count: int = 1,
         nan_from: int | None = None,
         interrupt_at: int | None = None,
+        sigint_at: int | None = None,
     ):
         if global_batch % process_count:
             raise ValueError(f"global_batch={global_batch} must split over {process_count}")
@@ -64,7 +65,7 @@ class ArrayIterator:
             process_index * global_batch // process_count,
             (process_index + 1) * global_batch // process_count,
         )
-        self.nan_from, self.interrupt_at = nan_from, interrupt_at
+        self.nan_from, self.interrupt_at, self.sigint_at = nan_from, interrupt_at, sigint_at
         self.index = 0
 
     def __iter__(self):
@@ -82,6 +83,8 @@ class ArrayIterator:
     def __next__(self) -> dict[str, np.ndarray]:
         if self.interrupt_at is not None and self.index == self.interrupt_at:
             raise KeyboardInterrupt
+        if self.index == self.sigint_at:
+            signal.raise_signal(signal.SIGINT)
         batch = self.global_batch_at(self.index)
         self.index += 1
         return {k: v[self.rows] for k, v in batch.items()}

@@ -1,9 +1,13 @@
 """Process-level set-up shared by entry points and tests: compilation cache, run directories,
-atomic JSON, and the hardware a benchmark ran on."""
+atomic JSON, the hardware a benchmark ran on, and SIGINT deferred to a safe point."""
 
+import contextlib
 import json
 import os
 import platform
+import signal
+import threading
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -65,3 +69,37 @@ def hardware() -> dict[str, Any]:
         "processor": platform.processor() or platform.machine(),
         "jax": jax.__version__,
     }
+
+
+class StopRequest:
+    """Set by the first SIGINT inside `deferred_sigint`; the code polls `requested`."""
+
+    def __init__(self) -> None:
+        self.requested = False
+
+
+@contextlib.contextmanager
+def deferred_sigint() -> Iterator[StopRequest]:
+    """Turn the first SIGINT (Ctrl-C, `timeout --signal=INT`) into a request to stop at the
+    next safe point instead of a KeyboardInterrupt wherever the main thread happens to be (in
+    a jitted call whose inputs were donated, say, which would lose the state). A second SIGINT
+    raises KeyboardInterrupt at once. The previous handler comes back on exit. Outside the
+    main thread (where Python allows no handler) SIGINT behaves as before and `requested`
+    stays False.
+    """
+    stop = StopRequest()
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+
+    def handler(signum, frame) -> None:
+        if stop.requested:
+            raise KeyboardInterrupt
+        stop.requested = True
+        print("SIGINT: stopping after this step (again to interrupt at once)", flush=True)
+
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield stop
+    finally:
+        signal.signal(signal.SIGINT, previous)

@@ -178,8 +178,11 @@ def train(
     fresh; `overwrite` starts fresh in an existing directory, deleting its checkpoints and
     logs. A directory holding files needs one or the other. `init_params` maps a fresh state's
     parameters to the ones to start from (e.g. pretrained weights, placed on the given leaves'
-    shardings); it is not applied on resume. On KeyboardInterrupt the current
-    state is checkpointed before the interrupt propagates. If `train_iter` runs out early the
+    shardings); it is not applied on resume. A SIGINT (Ctrl-C) stops the loop after the step
+    in flight (process 0's signal decides on a multi-process run); that state is checkpointed
+    and KeyboardInterrupt raised. A second SIGINT, or a KeyboardInterrupt raised elsewhere
+    (the data iterator, a thread), interrupts at once; the state is still checkpointed where
+    it is intact. If `train_iter` runs out early the
     run ends there (with a warning), checkpointed as if it were the last step. A `train_iter`
     with a `close()` method (a `Loader` with worker processes) is closed when training ends.
 
@@ -262,6 +265,7 @@ def train(
                 train_iter.close()
 
         cleanup.callback(close_input)
+        sigint = cleanup.enter_context(runtime.deferred_sigint())
 
         def save(force: bool) -> None:
             if force or checkpoints.should_save(step):
@@ -273,6 +277,7 @@ def train(
         last_log = (step, time.perf_counter())
         host_s = dict.fromkeys(("step", "input", "wait"), 0.0)  # since the last log line
         deadline = None  # set when the first step returns: compiling it is not training
+        saved_on_stop = False
         try:
             batch = None
             if step < loop_cfg.num_steps:
@@ -289,6 +294,10 @@ def train(
                 step += 1
                 data_state = batch_data_state  # matches the state: the next batch is unread
                 batch = None
+                if _all_agree(sigint.requested):
+                    save(force=True)
+                    saved_on_stop = True
+                    raise KeyboardInterrupt(f"SIGINT: stopped after step {step}, checkpointed")
                 if deadline is not None and _all_agree(time.perf_counter() >= deadline):
                     print(f"stopping at step {step}: LoopConfig.max_minutes reached")
                 elif step < loop_cfg.num_steps:
@@ -332,7 +341,7 @@ def train(
                     final |= {f"eval/{k}": float(v) for k, v in results.items()}
                 save(force=last)
         except KeyboardInterrupt:
-            if not any(x.is_deleted() for x in leaves):
+            if not saved_on_stop and not any(x.is_deleted() for x in leaves):
                 save(force=True)  # the Checkpointer's close waits for it to be written
             raise
     return final
