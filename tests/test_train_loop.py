@@ -307,6 +307,13 @@ def test_checkpoints_keep_and_restore_params_only(tmp_path, mesh):
         checkpoint.restore_params_only(ckpt_dir, step=1)
 
 
+def test_resolve_step_says_when_a_run_saved_nothing(tmp_path):
+    with checkpoint.Checkpointer(tmp_path / "checkpoints"):
+        pass
+    with pytest.raises(FileNotFoundError, match="no checkpoint saved in .*checkpoints"):
+        checkpoint.resolve_step(tmp_path / "checkpoints")
+
+
 def _params_at(ckpt_dir, step):
     return checkpoint.restore_params_only(ckpt_dir, step=step)
 

@@ -220,11 +220,13 @@ def resolve_step(directory: str | Path, step: int | None = None) -> int:
     directory = Path(directory).absolute()
     manager = ocp.CheckpointManager(directory, options=ocp.CheckpointManagerOptions(create=False))
     steps = list(manager.all_steps())
-    step = manager.latest_step() if step is None else step
+    wanted = manager.latest_step() if step is None else step
     manager.close()
-    if step is None or step not in steps:
-        raise FileNotFoundError(f"no checkpoint at step {step} in {directory}; saved: {steps}")
-    return step
+    if not steps:
+        raise FileNotFoundError(f"no checkpoint saved in {directory} (the run saved none yet)")
+    if wanted not in steps:
+        raise FileNotFoundError(f"no checkpoint at step {wanted} in {directory}; saved: {steps}")
+    return wanted
 
 
 def _step_dir(directory: str | Path, step: int | None) -> Path:
