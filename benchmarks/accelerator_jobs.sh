@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# The measurements BUILD_NOTES.md lists as open, for one GPU, in priority order. Each job runs
-# alone (timings must not share the GPU) under its own time limit, logs to OUT/NAME.log and
+# The measurements BUILD_NOTES.md lists as open, for one GPU, in priority order. Each timed job
+# runs alone (timings must not share the GPU) under its own time limit, logs to OUT/NAME.log and
 # writes its JSON under OUT; a job that fails or runs out of time is noted and the next one runs.
 #
 #     bash benchmarks/accelerator_jobs.sh [OUT] [JOB ...]     # default OUT: runs/accelerator
@@ -11,7 +11,7 @@
 # rewritten flat caster (76k frames/s), bench rollout (20.6k env-steps/s), the RLBench-like
 # suite with the small model (212 s), both caster layouts (render only), batch-1 latency with
 # command buffers, bench train at batch 128, the 2D-only run on 2,048 episodes with its head
-# (14,688 steps). The dataset is not kept between sessions: the pretraining job needs
+# (14,688 steps, on the old sim workspace, so it runs again below). The dataset is not kept between sessions: the pretraining job needs
 # generate_calvin in the same session (about 6 minutes on one H200).
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -22,25 +22,29 @@ WANT=" $* "
 
 . benchmarks/job.sh
 
-# The learning run first: it needs the session's longest stretch. 2,048 episodes (354 s on one
-# H200 with generation's threads); a run cut by its limit resumes with the shards it finished.
+# The learning runs first: they need the session's longest stretch. 2,048 episodes with the
+# fixed sim workspace (354 s on one H200 before it; 1,024 took 254 s on one H100); a run cut by
+# its limit resumes with the shards it finished.
 job generate_calvin 620 python -m experiments.generate_data --config generate_calvin \
   --out data/calvin --episodes 2048 --episodes-per-shard 256 --resume
-# The 3D run the same way as the recorded 2D one (benchmarks/learn_h200_2048_head: 14,688
-# steps, 6 loader workers, evaluated and saved every 1,500 steps), alone on the GPU: about 8
-# minutes at the measured 33.6 steps/s. The configs now hold the voxel sampler, the
-# reconstruction head and the task-caption repeats of those runs. The loop stops with a
-# TimeoutError if the loader blocks (LoopConfig.data_timeout_s) instead of hanging.
-job pretrain_small 1200 python -m experiments.pretrain --config pretrain_small \
-  --workdir runs/pretrain_small --overwrite --loader.workers 6 --loop.max-minutes 15 \
-  --optimizer.total-steps 14688 --loop.num-steps 14688 --loop.eval-every 1500 \
-  --loop.checkpoint-every 1500 --loop.keep 12
-job offline_3d 200 python -m experiments.evaluate --suite offline \
-  --checkpoint runs/pretrain_small --out "$OUT/offline_3d"
-# The recorded tables score 512 held-out samples (77 boxes: one box is 1.3 points of Acc@25);
-# 2,048 samples (about 300 boxes) tell 60% apart from the 2D model's 57% more surely.
+# The 3D run and the 2D-only one like for like: the same data, 10,000 steps each on the same
+# schedule, one after the other alone on the GPU (about 5 minutes each at the measured 33.6
+# steps/s; the recorded 2D run on the old workspace had 14,688). The configs hold the voxel
+# sampler, the reconstruction head and the task-caption repeats. The loop stops with a
+# TimeoutError if the loader blocks (LoopConfig.data_timeout_s) instead of hanging, and a run
+# cut by its job limit saves the step it was on.
+for c in pretrain_small pretrain_small_2d; do
+  job "$c" 540 python -m experiments.pretrain --config "$c" --workdir "runs/$c" --overwrite \
+    --loader.workers 6 --loop.max-minutes 7 --optimizer.total-steps 10000 \
+    --loop.num-steps 10000 --loop.eval-every 2500 --loop.checkpoint-every 2500 --loop.keep 4
+done
+# 2,048 held-out samples (about 300 boxes; one box of the 512-sample tables' 77 was 1.3 points
+# of Acc@25) tell 60% and a few points between the two models apart; both at once.
 job offline_3d_2048 400 python -m experiments.evaluate --suite offline \
-  --checkpoint runs/pretrain_small --offline.max-samples 2048 --out "$OUT/offline_3d_2048"
+  --checkpoint runs/pretrain_small --offline.max-samples 2048 --out "$OUT/offline_3d_2048" &
+job offline_2d_2048 400 python -m experiments.evaluate --suite offline \
+  --checkpoint runs/pretrain_small_2d --offline.max-samples 2048 --out "$OUT/offline_2d_2048" &
+wait
 # The leading-axis layout rendered 2.07x as fast, but the whole env bench did not finish within
 # 150 s with it (the minor axis: about 100 s): which program is slow, compile or run?
 # Control with render alone first (the suspect: its program compiled in 48 s with the minor axis).
