@@ -11,8 +11,9 @@
 # rewritten flat caster (76k frames/s), bench rollout (20.6k env-steps/s), the RLBench-like
 # suite with the small model (212 s), both caster layouts (render only), batch-1 latency with
 # command buffers, bench train at batch 128, the 2D-only run on 2,048 episodes with its head
-# (14,688 steps, on the old sim workspace, so it runs again below). The dataset is not kept between sessions: the pretraining job needs
-# generate_calvin in the same session (about 6 minutes on one H200).
+# (14,688 steps, on the old sim workspace, so it runs again below). The dataset is not kept
+# between sessions: the pretraining jobs need generate_calvin in the same session (about 6
+# minutes on one H200).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:-runs/accelerator}
