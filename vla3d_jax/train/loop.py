@@ -182,9 +182,9 @@ def train(
     in flight (process 0's signal decides on a multi-process run); that state is checkpointed
     and KeyboardInterrupt raised. A second SIGINT, or a KeyboardInterrupt raised elsewhere
     (the data iterator, a thread), interrupts at once; the state is still checkpointed where
-    it is intact. If `train_iter` runs out early the
-    run ends there (with a warning), checkpointed as if it were the last step. A `train_iter`
-    with a `close()` method (a `Loader` with worker processes) is closed when training ends.
+    it is intact. If `train_iter` runs out early the run ends there (with a warning),
+    checkpointed as if it were the last step. A `train_iter` with a `close()` method (a
+    `Loader` with worker processes) is closed when training ends.
 
     Besides the step's metrics, each log line has `steps_per_sec` and three host timings, means
     over the steps since the last line: `step_ms`, the time spent in the call that queues the
