@@ -65,7 +65,8 @@ wait
 
 # Phase 3, about 5 minutes, at once: the goal and localisation tables of both alignment runs
 # (per suite), and the closed loops with and without the imagined goal (the world model samples
-# both goals at every call of the imagined-goal policy).
+# both goals at every call of the imagined-goal policy), in two chunks each, so that a loop cut
+# by its limit still reports its first chunk.
 for d in "${DATA[@]}"; do
   s=${d#data/}
   job "world_model_$s" 420 python -m experiments.world_model --checkpoint runs/align_small \
@@ -74,15 +75,15 @@ for d in "${DATA[@]}"; do
     --checkpoint runs/align_small_text --data "$d" --out "$OUT/world_model_text_$s" --overwrite &
 done
 job calvin_imagined 420 python -m experiments.evaluate --suite calvin --policy world_model \
-  --checkpoint runs/align_small --chains 32 --out "$OUT/calvin_imagined" --overwrite &
+  --checkpoint runs/align_small --chains 32 --chunk 16 --out "$OUT/calvin_imagined" --overwrite &
 job calvin_no_goal 420 python -m experiments.evaluate --suite calvin --policy world_model \
-  --checkpoint runs/align_small --chains 32 --no-imagine-goal --out "$OUT/calvin_no_goal" \
+  --checkpoint runs/align_small --chains 32 --chunk 16 --no-imagine-goal --out "$OUT/calvin_no_goal" \
   --overwrite &
 if [ ${#DATA[@]} -gt 1 ]; then
   job rlbench_imagined 420 python -m experiments.evaluate --suite rlbench --policy world_model \
-    --checkpoint runs/align_small --episodes 16 --out "$OUT/rlbench_imagined" --overwrite &
+    --checkpoint runs/align_small --episodes 16 --chunk 32 --out "$OUT/rlbench_imagined" --overwrite &
   job rlbench_no_goal 420 python -m experiments.evaluate --suite rlbench --policy world_model \
-    --checkpoint runs/align_small --episodes 16 --no-imagine-goal --out "$OUT/rlbench_no_goal" \
+    --checkpoint runs/align_small --episodes 16 --chunk 32 --no-imagine-goal --out "$OUT/rlbench_no_goal" \
     --overwrite &
 fi
 wait

@@ -16,7 +16,9 @@
 Writes into `--out`: `report.md` (the results table in the paper's layout, the protocol card and,
 for CALVIN, per-task success), `results.json` (card + summary), `episodes.json` (every chain or
 episode: tasks, success, steps) and `strips/*.png` (front-view frames of the first rollouts).
-Chains / episodes run `--chunk` at a time through one compiled program (0: all at once).
+Chains / episodes run `--chunk` at a time through one compiled program (0: all at once). Ctrl-C
+(SIGINT) stops after the chunk in flight: the report and `episodes.json` cover the chunks done
+(`summary.interrupted` in `results.json` says how many of how many), then the command exits.
 """
 
 import dataclasses
@@ -34,7 +36,12 @@ from vla3d_jax.eval import baselines, protocol
 from vla3d_jax.eval.offline import OfflineConfig
 from vla3d_jax.export.policy import PolicyConfig
 from vla3d_jax.infer import WorldModelConfig
-from vla3d_jax.runtime import enable_compilation_cache, prepare_run_dir, write_json
+from vla3d_jax.runtime import (
+    deferred_sigint,
+    enable_compilation_cache,
+    prepare_run_dir,
+    write_json,
+)
 from vla3d_jax.sharding import devices_mesh
 
 
@@ -253,10 +260,14 @@ def main(cfg: Evaluate) -> dict[str, Any]:
             np.mean(partial[key]))})  # fmt: skip
 
     t0 = time.time()
-    result = ev.run(params, progress=progress)
+    with deferred_sigint() as sigint:  # Ctrl-C: stop after the chunk, report what is done
+        result = ev.run(params, progress=progress, stop=lambda: sigint.requested)
     bar.close()
     wall = time.time() - t0
     summary = result["summary"]
+    done = len(result["index"])
+    if done < total:
+        summary["interrupted"] = {"done": done, "requested": total}
     card = _card(cfg, ev, env, wall)
     if cfg.suite == "calvin":
         table = protocol.calvin_table([(ev.policy.name, summary)], paper=cfg.paper_rows)
@@ -277,8 +288,16 @@ def main(cfg: Evaluate) -> dict[str, Any]:
                                         result["success"], result["first"], result["diverged"],
                                         strict=True)
         ]  # fmt: skip
+    unit = "chains" if cfg.suite == "calvin" else "episodes"
+    if done < total:
+        note = f"**Interrupted** after {done} of {total} {unit}: the table covers those.\n\n"
+        extra = note + extra
     paths = protocol.write_report(out, card, table, summary, extra)
     write_json(out / "episodes.json", episodes)
+    if done < total:
+        raise KeyboardInterrupt(
+            f"SIGINT: stopped after {done} of {total} {unit}; partial results in {out}"
+        )
     strips = _strips(cfg, ev, env, out)
     print(table)
     print(f"wrote {paths['markdown']}, {paths['json']}, {len(strips)} strips ({wall:.0f} s)")

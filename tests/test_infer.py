@@ -3,6 +3,7 @@ the `experiments.world_model` entry point, the exported loop against the in-proc
 rollout-policy wiring, and TPU lowering of every step."""
 
 import json
+import signal
 
 import jax
 import numpy as np
@@ -173,18 +174,32 @@ def test_rollout_policy_wiring(world):
         assert actions.shape == (b, 2, 7)
 
 
-def test_closed_loop_runs_with_the_world_model_policy(world_model_runs, tmp_path):
+def test_closed_loop_runs_with_the_world_model_policy(world_model_runs, tmp_path, monkeypatch):
     """The imagined-goal world model as the policy of a real CALVIN-like rollout (not only
-    traced, as above): the engine hands it one key per world."""
+    traced, as above): the engine hands it one key per world. A Ctrl-C during the first of two
+    chunks (sent when the progress bar first moves) stops the evaluation after it, with the
+    report of that chunk written."""
     from experiments import evaluate
 
-    args = ["--suite", "calvin", "--policy", "world_model", "--chains", "2", "--length", "1",
-            "--steps", "20", "--strips", "0", "--checkpoint", str(world_model_runs / "align"),
-            "--out", str(tmp_path / "calvin"),
+    class InterruptedBar(evaluate.tqdm):
+        def update(self, n=1):
+            super().update(n)
+            signal.raise_signal(signal.SIGINT)
+
+    monkeypatch.setattr(evaluate, "tqdm", InterruptedBar)
+    out = tmp_path / "calvin"
+    args = ["--suite", "calvin", "--policy", "world_model", "--chains", "4", "--chunk", "2",
+            "--length", "1", "--steps", "20", "--strips", "0",
+            "--checkpoint", str(world_model_runs / "align"), "--out", str(out),
             "--world-model.max-prompt-tokens", "128",  # the tiny corpus spells unseen tasks
             *[a.replace("--loop.", "--world-model.") for a in LOOP_ARGS]]  # fmt: skip
-    result = evaluate.main(tyro.cli(evaluate.Evaluate, args=args))
-    summary = result["summary"]
+    with pytest.raises(KeyboardInterrupt, match="stopped after 2 of 4 chains"):
+        evaluate.main(tyro.cli(evaluate.Evaluate, args=args))
+    results = json.loads((out / "results.json").read_text())
+    summary = results["summary"]
     assert summary["chains"] == 2 and summary["diverged"] == 0
+    assert summary["interrupted"] == {"done": 2, "requested": 4}
     assert sum(t["attempts"] for t in summary["tasks"].values()) == 2
-    assert result["card"]["policy"] == "world-model"
+    assert results["card"]["policy"] == "world-model"
+    assert len(json.loads((out / "episodes.json").read_text())) == 2
+    assert "Interrupted** after 2 of 4 chains" in (out / "report.md").read_text()

@@ -221,6 +221,9 @@ def test_chunked_rollouts_equal_one_batch_and_reuse_one_program():
     for key in whole:
         np.testing.assert_array_equal(parts[key], whole[key], err_msg=key)
     assert len(traces) == 2  # one program for 7 worlds, one for chunks of 3 (padded last)
+    calls = []
+    early = ro.run_chunked(7, 3, lambda idx, n: calls.append(n) or {"i": idx}, stop=lambda: True)
+    assert calls == [0] and early["i"].tolist() == [0, 1, 2]  # stopped after the first chunk
     gaps = np.linalg.norm(np.diff(whole["final"][:, :3], axis=0), axis=-1)
     assert gaps.min() > 1e-3  # the worlds really differ
 

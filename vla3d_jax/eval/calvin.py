@@ -188,12 +188,16 @@ class CalvinEval:
         return {**host, "calls": np.asarray(out["calls"]), "chain": chains, "index": indices}
 
     def run(
-        self, params: Any = None, progress: Callable[[int, dict], None] | None = None
+        self,
+        params: Any = None,
+        progress: Callable[[int, dict], None] | None = None,
+        stop: Callable[[], bool] | None = None,
     ) -> dict[str, Any]:
-        """Every chain; returns per-chain arrays and `summary` (see `summarise`)."""
+        """Every chain (or the chunks done when `stop()` turns true); returns per-chain arrays
+        and `summary` (see `summarise`)."""
         cfg = self.config
         run = lambda idx, n: self.run_chunk(params, idx, n)  # noqa: E731
-        out = run_chunked(cfg.chains, cfg.chunk, run, progress, self.engine.world_multiple)
+        out = run_chunked(cfg.chains, cfg.chunk, run, progress, self.engine.world_multiple, stop)
         out["summary"] = summarise(out["chain"], out["success"], self.env.task_names)
         out["summary"]["diverged"] = int(out["diverged"].sum())
         return out

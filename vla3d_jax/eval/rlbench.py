@@ -191,12 +191,18 @@ class RLBenchEval:
         }
 
     def run(
-        self, params: Any = None, progress: Callable[[int, dict], None] | None = None
+        self,
+        params: Any = None,
+        progress: Callable[[int, dict], None] | None = None,
+        stop: Callable[[], bool] | None = None,
     ) -> dict[str, Any]:
-        """Every episode; per-episode arrays and `summary` (per column, see `summarise`)."""
+        """Every episode (or the chunks done when `stop()` turns true); per-episode arrays and
+        `summary` (per column, see `summarise`)."""
         cfg = self.config
         run = lambda idx, n: self.run_chunk(params, idx, n)  # noqa: E731
-        out = run_chunked(self.num_episodes, cfg.chunk, run, progress, self.engine.world_multiple)
+        out = run_chunked(
+            self.num_episodes, cfg.chunk, run, progress, self.engine.world_multiple, stop
+        )
         out["summary"] = summarise(
             cfg.columns, out["column"], out["success"], out["first"], out["diverged"]
         )

@@ -527,13 +527,14 @@ def run_chunked(
     fn: Callable[[np.ndarray, int], dict[str, np.ndarray]],
     progress: Callable[[int, dict[str, np.ndarray]], None] | None = None,
     multiple: int = 1,
+    stop: Callable[[], bool] | None = None,
 ) -> dict[str, np.ndarray]:
     """Run episodes 0..num-1 through `fn(indices, chunk_number) -> {name: [chunk, ...]}` in
     chunks of `chunk` (0 or >= num: one chunk), rounded up to a multiple of `multiple` (an
     engine's `world_multiple`). Chunks short of that size (the last one) are padded with copies
     of their first index so that every call has the same shape (one compiled program); padded
     rows are dropped. Returns every output concatenated over episodes; `progress(done, partial)`
-    after each chunk.
+    after each chunk. When `stop()` is true after a chunk, the chunks done so far are returned.
     """
     if num < 1:
         raise ValueError(f"run_chunked: need at least one episode, got {num}")
@@ -552,6 +553,8 @@ def run_chunked(
         parts.append({key: np.asarray(v)[:valid] for key, v in out.items()})
         if progress is not None:
             progress(lo + valid, {key: np.concatenate([p[key] for p in parts]) for key in out})
+        if stop is not None and stop():
+            break
     return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
 
 
