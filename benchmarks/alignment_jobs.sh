@@ -75,16 +75,18 @@ for d in "${DATA[@]}"; do
     --checkpoint runs/align_small_text --data "$d" --out "$OUT/world_model_text_$s" --overwrite &
 done
 job calvin_imagined 420 python -m experiments.evaluate --suite calvin --policy world_model \
-  --checkpoint runs/align_small --chains 32 --chunk 16 --out "$OUT/calvin_imagined" --overwrite &
-job calvin_no_goal 420 python -m experiments.evaluate --suite calvin --policy world_model \
-  --checkpoint runs/align_small --chains 32 --chunk 16 --no-imagine-goal --out "$OUT/calvin_no_goal" \
+  --checkpoint runs/align_small --chains 32 --chunk 16 --out "$OUT/calvin_imagined" \
   --overwrite &
+job calvin_no_goal 420 python -m experiments.evaluate --suite calvin --policy world_model \
+  --checkpoint runs/align_small --chains 32 --chunk 16 --no-imagine-goal \
+  --out "$OUT/calvin_no_goal" --overwrite &
 if [ ${#DATA[@]} -gt 1 ]; then
   job rlbench_imagined 420 python -m experiments.evaluate --suite rlbench --policy world_model \
-    --checkpoint runs/align_small --episodes 16 --chunk 32 --out "$OUT/rlbench_imagined" --overwrite &
-  job rlbench_no_goal 420 python -m experiments.evaluate --suite rlbench --policy world_model \
-    --checkpoint runs/align_small --episodes 16 --chunk 32 --no-imagine-goal --out "$OUT/rlbench_no_goal" \
+    --checkpoint runs/align_small --episodes 16 --chunk 32 --out "$OUT/rlbench_imagined" \
     --overwrite &
+  job rlbench_no_goal 420 python -m experiments.evaluate --suite rlbench --policy world_model \
+    --checkpoint runs/align_small --episodes 16 --chunk 32 --no-imagine-goal \
+    --out "$OUT/rlbench_no_goal" --overwrite &
 fi
 wait
 echo "ALL DONE" >>"$OUT/jobs.txt"
