@@ -250,8 +250,8 @@ def main(cfg: Evaluate) -> dict[str, Any]:
         return offline(cfg, out)
     ev, env, params = _suite(cfg)
     total = ev.config.chains if cfg.suite == "calvin" else ev.num_episodes
-    bar = tqdm(total=total, desc=f"{cfg.suite} / {ev.policy.name}", unit="chain" if
-               cfg.suite == "calvin" else "episode")  # fmt: skip
+    unit = "chain" if cfg.suite == "calvin" else "episode"
+    bar = tqdm(total=total, desc=f"{cfg.suite} / {ev.policy.name}", unit=unit)
 
     def progress(done: int, partial: dict) -> None:
         bar.update(done - bar.n)
@@ -266,7 +266,8 @@ def main(cfg: Evaluate) -> dict[str, Any]:
     wall = time.time() - t0
     summary = result["summary"]
     done = len(result["index"])
-    if done < total:
+    interrupted = f"{done} of {total} {unit}s" if done < total else ""
+    if interrupted:
         summary["interrupted"] = {"done": done, "requested": total}
     card = _card(cfg, ev, env, wall)
     if cfg.suite == "calvin":
@@ -288,16 +289,12 @@ def main(cfg: Evaluate) -> dict[str, Any]:
                                         result["success"], result["first"], result["diverged"],
                                         strict=True)
         ]  # fmt: skip
-    unit = "chains" if cfg.suite == "calvin" else "episodes"
-    if done < total:
-        note = f"**Interrupted** after {done} of {total} {unit}: the table covers those.\n\n"
-        extra = note + extra
+    if interrupted:
+        extra = f"**Interrupted** after {interrupted}: the table covers those.\n\n" + extra
     paths = protocol.write_report(out, card, table, summary, extra)
     write_json(out / "episodes.json", episodes)
-    if done < total:
-        raise KeyboardInterrupt(
-            f"SIGINT: stopped after {done} of {total} {unit}; partial results in {out}"
-        )
+    if interrupted:
+        raise KeyboardInterrupt(f"SIGINT: stopped after {interrupted}; partial results in {out}")
     strips = _strips(cfg, ev, env, out)
     print(table)
     print(f"wrote {paths['markdown']}, {paths['json']}, {len(strips)} strips ({wall:.0f} s)")

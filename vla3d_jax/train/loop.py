@@ -98,11 +98,14 @@ def _host_int(x: jax.Array) -> int:
     return int(np.asarray(x.addressable_data(0)))
 
 
-def _all_agree(flag: bool) -> bool:
-    """Process 0's `flag` on every process (clocks differ; the processes must stop together)."""
-    if jax.process_count() == 1:
-        return flag
-    return bool(multihost_utils.broadcast_one_to_all(np.bool_(flag)))
+def _stop_reason(sigint: bool, deadline: float | None) -> str | None:
+    """Why process 0 stops after this step: "sigint", "max_minutes" or None (go on). Every
+    process gets process 0's answer, in one broadcast per step on a multi-process run (clocks
+    and signals differ; the processes must stop together)."""
+    code = 2 if sigint else int(deadline is not None and time.perf_counter() >= deadline)
+    if jax.process_count() > 1:
+        code = int(multihost_utils.broadcast_one_to_all(np.int32(code)))
+    return (None, "max_minutes", "sigint")[code]
 
 
 def _prepare(workdir: Path, resume: bool, overwrite: bool) -> None:
@@ -294,11 +297,12 @@ def train(
                 step += 1
                 data_state = batch_data_state  # matches the state: the next batch is unread
                 batch = None
-                if _all_agree(sigint.requested):
+                reason = _stop_reason(sigint.requested, deadline)
+                if reason == "sigint":
                     save(force=True)
                     saved_on_stop = True
                     raise KeyboardInterrupt(f"SIGINT: stopped after step {step}, checkpointed")
-                if deadline is not None and _all_agree(time.perf_counter() >= deadline):
+                if reason == "max_minutes":
                     print(f"stopping at step {step}: LoopConfig.max_minutes reached")
                 elif step < loop_cfg.num_steps:
                     t0 = time.perf_counter()

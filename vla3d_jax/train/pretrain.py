@@ -157,7 +157,7 @@ def run_pretrain(cfg: PretrainConfig) -> dict[str, float]:
         "dataset_statistics": [info["statistics"] for info in infos],
         "dataset_features": infos[0]["features"],
         "action_bounds": infos[0]["config"]["templates"]["action_bounds"],
-        "box_bounds": infos[0]["config"]["templates"]["box_bounds"],
+        "box_bounds": dataclasses.asdict(workspace),
     }
     return train(
         cfg.loop,
