@@ -30,6 +30,11 @@ mkdir -p "$OUT"
 . benchmarks/job.sh
 export XLA_PYTHON_CLIENT_PREALLOCATE=false  # several processes share the GPU
 
+# The diffusion stages decode in loader worker processes: with the decoding threads inside the
+# training process, the autoencoder's loop spent 213 ms per step in the host call that queues
+# the step (3 ms waiting for the GPU), as the pretraining loop did before it had workers.
+FEED=(--loader.workers 3 --loader.read-threads 4)
+
 # About 5.5 minutes: 384 + 128 episodes (on one H100, 512 + 192 took 186 + 113 s), the
 # autoencoder beside the second.
 job generate_calvin 300 python -m experiments.generate_data --config generate_calvin \
@@ -37,7 +42,7 @@ job generate_calvin 300 python -m experiments.generate_data --config generate_ca
 job generate_rlbench 240 python -m experiments.generate_data --config generate_rlbench \
   --out data/rlbench --episodes 128 --episodes-per-shard 128 --resume --tokenizer-from data/calvin &
 job diffusion_vae 270 python -m experiments.train_diffusion --config diffusion_vae_small \
-  --data data/calvin --overwrite --loop.max-minutes 1.5 --optimizer.total-steps 1000 \
+  --data data/calvin --overwrite "${FEED[@]}" --loop.max-minutes 1.5 --optimizer.total-steps 1000 \
   --loop.num-steps 1000 --loop.checkpoint-every 1000 --eval-batches 0 &
 wait
 DATA=(data/calvin data/rlbench)
@@ -49,14 +54,14 @@ fi
 # Phase 1, about 7 minutes: the RGB-D model, the LLM and the point model at once (each in its
 # own process).
 job diffusion_rgbd 420 python -m experiments.train_diffusion --config diffusion_rgbd_small \
-  --data "${DATA[@]}" --overwrite --loop.max-minutes 2 --optimizer.total-steps 1500 \
+  --data "${DATA[@]}" --overwrite "${FEED[@]}" --loop.max-minutes 2 --optimizer.total-steps 1500 \
   --loop.num-steps 1500 --loop.checkpoint-every 1500 --eval-batches 0 &
 job pretrain_small 420 python -m experiments.pretrain --config pretrain_small --data "${DATA[@]}" \
   --workdir runs/pretrain_small --overwrite --loader.workers 2 --loop.max-minutes 3.5 \
   --optimizer.total-steps 3000 --loop.num-steps 3000 --loop.eval-every 3000 \
   --loop.checkpoint-every 3000 &
 job diffusion_point 420 python -m experiments.train_diffusion --config diffusion_point_small \
-  --data "${DATA[@]}" --overwrite --loop.max-minutes 3 --optimizer.total-steps 1500 \
+  --data "${DATA[@]}" --overwrite "${FEED[@]}" --loop.max-minutes 3 --optimizer.total-steps 1500 \
   --loop.num-steps 1500 --loop.eval-every 1500 --loop.checkpoint-every 1500 &
 wait
 

@@ -90,17 +90,18 @@ def test_rgbd_run_froze_the_autoencoder_it_was_given(runs):
     assert assets["model_config"]["vae"]["scaling_factor"] == assets["sources"]["latent_scale"]
 
 
-def test_resume_continues_to_the_step_count_and_refuses_a_used_workdir(runs, tmp_path):
+def test_resume_continues_to_the_step_count_and_refuses_a_used_workdir(runs, tmp_path, capsys):
     root, data, _ = runs
     shutil.copytree(root / "point", tmp_path / "point")
     with pytest.raises(FileExistsError, match="--resume"):
         train_diffusion.main(_args(data, tmp_path, "point"))
-    final = diffusion.run_diffusion(
-        _cfg(data, tmp_path, "point", resume=True, eval_batches=0,
-             loop=dataclasses.replace(_cfg(data, tmp_path, "point").loop, num_steps=STEPS + 1,
-                                      progress=False, eval_every=0)),
-    )  # fmt: skip
-    assert np.isfinite(final["loss"])
+    capsys.readouterr()
+    final = train_diffusion.main(
+        _args(data, tmp_path, "point", steps=STEPS + 1) + ["--resume", "--eval-batches", "0"]
+    )
+    assert np.isfinite(final["loss"]) and "eval/loss" not in final
+    out = capsys.readouterr().out  # no held-out table of nothing, no "loss nan"
+    assert "no held-out evaluation (eval_batches 0)" in out and "nan" not in out
     assert ckpt_lib.Checkpointer(tmp_path / "point" / "checkpoints").latest_step() == STEPS + 1
     rows = [json.loads(x) for x in (tmp_path / "point" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows if r.get("loss") is not None][-2:] == [STEPS, STEPS + 1]
