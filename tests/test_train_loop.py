@@ -204,8 +204,11 @@ def _read_events(path):
     return scalars
 
 
-def test_metrics_jsonl_and_tensorboard_are_written(tmp_path, mesh):
+def test_metrics_jsonl_and_tensorboard_are_written(tmp_path, mesh, capsys):
     final = _train(tmp_path, mesh, 3, log_every=2, checkpoint_every=10)
+    # One line says how long the start took (state, then the first step's batch and compile).
+    (started,) = [x for x in capsys.readouterr().out.splitlines() if x.startswith("first step")]
+    assert "after the loop began: the state was ready at" in started
     records = metrics_log.read_metrics(tmp_path)
     assert [r["step"] for r in records] == [2, 3]  # every log_every steps, and the last
     for key in ("loss", "grad_norm", "param_norm", "update_norm", "learning_rate", "mae"):

@@ -16,6 +16,7 @@ on the val split and reports each metric next to the copy-the-initial-state base
 
 import dataclasses
 import json
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -313,8 +314,13 @@ def build(cfg: DiffusionConfig, tokenizer, info: dict) -> tuple[Any, dict, Calla
                 f"DiffusionConfig.vae_workdir={cfg.vae_workdir!r} is a {vae_assets['kind']!r} "
                 "run, not an autoencoder ('vae') run"
             )
+        began = time.perf_counter()
         with Loader(cfg.data, "train", cfg.loader, tokenizer) as loader:
             scale = latent_scale(vae_model, [trim_batch(next(loader)) for _ in range(4)])
+        print(
+            f"latent scale {scale:.4f} from 4 training batches through the autoencoder "
+            f"({time.perf_counter() - began:.1f} s, its encoder's compile included)"
+        )
         vae = dataclasses.replace(vae_model.cfg, scaling_factor=scale, dtype=dtype)
         mcfg = rgbd_config(cfg, vae, image_size, tokenizer.vocab_size, dtype)
         source = {"vae": ckpt_lib.restore_params_only(Path(cfg.vae_workdir) / "checkpoints")}

@@ -198,6 +198,7 @@ def train(
     not by the device.
     """
     _check_iterator(train_iter)
+    began = time.perf_counter()
     workdir = Path(workdir).absolute()
     _prepare(workdir, resume, overwrite)
     user_assets = dict(assets or {})
@@ -243,6 +244,7 @@ def train(
         # the TrainState for what needs one (saving, evaluating).
         leaves = train_step.leaves(state)
         del state
+        state_s = time.perf_counter() - began
         at = train_step.index
 
         def state_now() -> TrainState:
@@ -281,6 +283,7 @@ def train(
         host_s = dict.fromkeys(("step", "input", "wait"), 0.0)  # since the last log line
         deadline = None  # set when the first step returns: compiling it is not training
         saved_on_stop = False
+        started = False  # the first step of this run has finished
         try:
             batch = None
             if step < loop_cfg.num_steps:
@@ -318,6 +321,13 @@ def train(
                 t0 = time.perf_counter()
                 streak = _host_int(leaves[at.nonfinite_streak])  # waits for this step
                 host_s["wait"] += time.perf_counter() - t0
+                if not started:  # where a slow start went
+                    started = True
+                    print(
+                        f"first step done {time.perf_counter() - began:.1f} s after the loop "
+                        f"began: the state was ready at {state_s:.1f} s, then came the first "
+                        "batch, the step's compile and its run"
+                    )
                 if step % loop_cfg.log_every == 0 or last or streak:
                     now = time.perf_counter()
                     steps = max(step - last_log[0], 1)
