@@ -195,7 +195,9 @@ def train(
     on the devices (with `LoopConfig.prefetch`, only the wait for the background thread; spent
     while the device runs the step), and `wait_ms`, the time then left waiting for the step to
     finish. A loop whose `wait_ms` is near zero is held back by the host (input or dispatch),
-    not by the device.
+    not by the device. When the run's first step has finished, one printed line says how long
+    after the loop began and when the state was ready (built or restored); the rest of that
+    time is the first batch, the step's compile and its run.
     """
     _check_iterator(train_iter)
     began = time.perf_counter()
