@@ -12,6 +12,9 @@ alignment (`align_debug`), each resuming what is already there, so on a fresh cl
 command runs the whole pipeline on CPU. Every stage trains `--debug-steps` steps (default 8, a
 smoke run dominated by XLA compiles; 0: each debug config's own 20-40 steps).
 
+On Ctrl-C (SIGINT) the batch in flight finishes, the episodes done are written as below (with
+`interrupted`: done / requested in `results.json`), then the command exits.
+
 Writes into `--out`: `results.json` (the metrics below, the generated goal spans, the protocol)
 and `goals.png` (per episode: initial, imagined and true goal image; the same for depth; the
 initial, imagined and true goal cloud seen from above). Metrics:
@@ -27,6 +30,7 @@ initial, imagined and true goal cloud seen from above). Metrics:
 import dataclasses
 import time
 from collections import defaultdict
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -42,7 +46,13 @@ from vla3d_jax.data.templates import goal_instruction
 from vla3d_jax.eval.actions import action_token_counts
 from vla3d_jax.infer import SCENE_FIELDS, WorldModel, WorldModelConfig, split_instruction
 from vla3d_jax.models.diffusion import goal_clouds
-from vla3d_jax.runtime import enable_compilation_cache, hardware, prepare_run_dir, write_json
+from vla3d_jax.runtime import (
+    deferred_sigint,
+    enable_compilation_cache,
+    hardware,
+    prepare_run_dir,
+    write_json,
+)
 from vla3d_jax.train import diffusion_eval
 
 
@@ -181,15 +191,21 @@ def _iou_summary(ious: list[float]) -> dict[str, float]:
     }
 
 
-def evaluate(wm: WorldModel, cfg: WorldModelRun, episodes: list[dict]) -> dict[str, Any]:
-    """Run the loop over `episodes` in batches; return metrics, texts and strip panels."""
+def evaluate(
+    wm: WorldModel, cfg: WorldModelRun, episodes: list[dict], stop: Callable[[], bool] | None = None
+) -> dict[str, Any]:
+    """Run the loop over `episodes` in batches; return metrics, texts and strip panels. With
+    `stop`, asked after each batch: when it says so, the rest are left out ("episodes" counts
+    those scored)."""
     vocab, pad = wm.vcfg.token_ids(), wm.tokenizer.pad_id
     action_ids = np.concatenate([vocab.aloc, vocab.arot, vocab.gripper]).astype(np.int32)
     loc_ious, span_ious = [], []
     sums: dict[str, float] = defaultdict(float)
     counts: dict[str, int] = defaultdict(int)
-    texts, panels = [], []
+    texts, panels, done = [], [], 0
     for start in range(0, len(episodes), cfg.batch_size):
+        if done and stop is not None and stop():
+            break
         chunk = episodes[start : start + cfg.batch_size]
         n = len(chunk)
         rows = chunk + [chunk[-1]] * (cfg.batch_size - n)  # pad to one batch shape
@@ -235,13 +251,14 @@ def evaluate(wm: WorldModel, cfg: WorldModelRun, episodes: list[dict]) -> dict[s
         for i in range(n):
             if len(panels) < cfg.strip_rows:
                 panels.append(_panels(wm, scene, goal, out, clouds, i))
+        done += n
     result = {k: sums[k] / counts[k] for k in sums if counts[k] and "actions_" not in k}
     actions = {
         name: 100.0 * sums[f"actions_{name}_correct"] / max(counts[f"actions_{name}_correct"], 1)
         for name in ("imagined_goal", "no_goal", "true_goal")
     }
     return {
-        "episodes": len(episodes),
+        "episodes": done,
         "localization": _iou_summary(loc_ious),
         "goal_span_boxes": _iou_summary(span_ious),
         "goal_span_ok": {
@@ -285,7 +302,17 @@ def table(r: dict[str, Any]) -> str:
         r["action_token_accuracy"],
     )
     fmt = lambda d, k: f"{d[k]:.2f}" if k in d else "n/a"  # noqa: E731
+    cut = r.get("interrupted")
     lines = [
+        *(
+            [
+                f"**Interrupted** after {cut['done']} of {cut['requested']} episodes: the tables "
+                "cover those.",
+                "",
+            ]
+            if cut
+            else []
+        ),  # fmt: skip
         f"episodes: {r['episodes']}; goal spans well formed: image {r['goal_span_ok']['image']:.2f}"
         f", pcd {r['goal_span_ok']['pcd']:.2f}",
         "",
@@ -324,7 +351,11 @@ def run(cfg: WorldModelRun, world: WorldModel | None = None) -> dict[str, Any]:
     data = cfg.data or tuple(wm.assets["data"])
     episodes = held_out_episodes(data, cfg.split, cfg.max_episodes)
     t1 = time.time()
-    result = evaluate(wm, cfg, episodes)
+    with deferred_sigint() as sigint:  # Ctrl-C: stop after the batch, write what is done
+        result = evaluate(wm, cfg, episodes, stop=lambda: sigint.requested)
+    interrupted = result["episodes"] < len(episodes)
+    if interrupted:
+        result["interrupted"] = {"done": result["episodes"], "requested": len(episodes)}
     panels = result.pop("_panels")
     if panels:
         diffusion_eval.save_grid(panels, out / "goals.png")
@@ -341,6 +372,11 @@ def run(cfg: WorldModelRun, world: WorldModel | None = None) -> dict[str, Any]:
     write_json(out / "results.json", result)
     print(table(result))
     print(f"wrote {out / 'results.json'} and {out / 'goals.png'}")
+    if interrupted:
+        raise KeyboardInterrupt(
+            f"SIGINT: stopped after {result['episodes']} of {len(episodes)} episodes; partial "
+            f"results in {out}"
+        )
     return result
 
 

@@ -107,6 +107,11 @@ def test_loader_batches_sharded_and_resumable(first):
         np.testing.assert_array_equal(nxt[k], again[k])
     only = Loader([out], "train", LoaderConfig(batch_size=4, families=("localization",)), tok)
     assert (np.asarray(next(only)["mode"]) == 1).all()
+    # A text longer than the loader's limit names the record, the field and the flag.
+    short = LoaderConfig(batch_size=4, max_prompt_tokens=4, read_threads=1)
+    want = r"record of episode .*its prompt is longer than LoaderConfig.max_prompt_tokens=4 "
+    with pytest.raises(ValueError, match=want + r".*--loader.max-prompt-tokens"):
+        next(Loader([out], "train", short, tok))
 
 
 def test_loader_workers_resume_exactly_and_refuse_another_count(first):

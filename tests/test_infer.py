@@ -2,6 +2,7 @@
 the `experiments.world_model` entry point, the exported loop against the in-process one, the
 rollout-policy wiring, and TPU lowering of every step."""
 
+import dataclasses
 import json
 import signal
 
@@ -95,6 +96,31 @@ def test_experiment_writes_results(world_model_runs, world, tmp_path):
     assert "| goal metric | imagined | copy initial |" in wm_exp.table(result)
 
 
+def test_experiment_interrupted_writes_the_batches_done(world_model_runs, world, tmp_path,
+                                                        monkeypatch):  # fmt: skip
+    """Ctrl-C in the first of two batches: that batch finishes, its episodes are written with
+    `interrupted`, and the command exits with KeyboardInterrupt."""
+    found = wm_exp.held_out_episodes
+    monkeypatch.setattr(wm_exp, "held_out_episodes", lambda *a: found(*a) * 2)  # two batches
+    real = world.run_loop
+
+    def run_loop(*args, **kwargs):  # the first call gets a SIGINT while it runs
+        monkeypatch.setattr(world, "run_loop", real)
+        signal.raise_signal(signal.SIGINT)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(world, "run_loop", run_loop)
+    out = tmp_path / "wm"
+    args = ["--checkpoint", str(world_model_runs / "align"), "--out", str(out), "--split",
+            "train", "--max-episodes", "2", "--batch-size", "2", *LOOP_ARGS]  # fmt: skip
+    with pytest.raises(KeyboardInterrupt, match="stopped after 2 of 4 episodes"):
+        wm_exp.run(tyro.cli(wm_exp.WorldModelRun, args=args), world)
+    saved = json.loads((out / "results.json").read_text())
+    assert saved["episodes"] == 2 and saved["interrupted"] == {"done": 2, "requested": 4}
+    assert np.isfinite(saved["goal"]["psnr"]) and (out / "goals.png").stat().st_size > 0
+    assert wm_exp.table(saved).startswith("**Interrupted** after 2 of 4 episodes")
+
+
 def test_exported_loop_equals_in_process(world, episodes, loop_out, tmp_path):
     from vla3d_jax.export.world_model import export_world_model
 
@@ -118,6 +144,14 @@ def test_every_step_lowers_for_tpu(world):
     params = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), world.params)
     for name, fn in world.steps.items():
         assert_lowers(fn, params, *specs[name])
+
+
+def test_a_text_run_refuses_prompts_longer_than_its_goal_models_read(world):
+    assets = world.assets | {"config": world.assets["config"] | {"condition": "text"}}
+    limit = world.model.rgbd.text.cfg.max_len
+    long = dataclasses.replace(LOOP, max_prompt_tokens=limit + 1)
+    with pytest.raises(ValueError, match=f"max_prompt_tokens={limit + 1} is longer than the goal"):
+        WorldModel(world.model, world.tokenizer, assets, long)
 
 
 def test_goal_prompts_follow_the_goal_box_mode(world):

@@ -407,6 +407,14 @@ class WorldModel(LoopHost):
         )
         self.model, self.assets, self.cfg, self.vcfg = model, assets, cfg, model.cfg
         self.condition = run["condition"]
+        if self.condition == "text":  # the goal prompts go to the diffusion models' own text
+            limit = min(model.rgbd.text.cfg.max_len, model.point.text.cfg.max_len)
+            if cfg.max_prompt_tokens > limit:
+                raise ValueError(
+                    f"WorldModelConfig.max_prompt_tokens={cfg.max_prompt_tokens} is longer than "
+                    f"the goal models' text conditioning ({limit} tokens), which a "
+                    f"'text'-conditioned run feeds the goal prompts to; use at most {limit}"
+                )
         self.action_bounds = tk.ActionBounds(**assets["action_bounds"])
         self.params = nnx.state(model, nnx.Param)
         meta = {k: assets[k] for k in ("box_bounds", "action_bounds")}

@@ -130,10 +130,19 @@ class _Decode(grain.transforms.Map):
                 prompt, answer = goal_box_variant(
                     prompt, answer, meta["instruction"], cfg.goal_boxes
                 )
-            p_ids, p_mask = self.tok.encode_batch([prompt], cfg.max_prompt_tokens)
-            a_ids, a_mask = self.tok.encode_batch([answer], cfg.max_answer_tokens)
         except ValueError as err:
             raise ValueError(f"{where}: {err}") from None
+        ids = {}
+        for name, text, limit in (("prompt", prompt, "max_prompt_tokens"),
+                                  ("answer", answer, "max_answer_tokens")):  # fmt: skip
+            try:
+                ids[name] = self.tok.encode_batch([text], getattr(cfg, limit))
+            except ValueError as err:
+                raise ValueError(
+                    f"{where}: its {name} is longer than LoaderConfig.{limit}="
+                    f"{getattr(cfg, limit)} ({err}); raise --loader.{limit.replace('_', '-')}"
+                ) from None
+        (p_ids, p_mask), (a_ids, a_mask) = ids["prompt"], ids["answer"]
         out |= {
             "prompt_ids": p_ids[0],
             "prompt_mask": p_mask[0],
