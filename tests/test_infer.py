@@ -147,6 +147,9 @@ def test_every_step_lowers_for_tpu(world):
 
 
 def test_a_text_run_refuses_prompts_longer_than_its_goal_models_read(world):
+    # By default the loop's prompts are as long as the alignment run trained them.
+    assert LOOP.max_prompt_tokens is None
+    assert world.max_prompt_tokens == world.assets["config"]["loader"]["max_prompt_tokens"]
     assets = world.assets | {"config": world.assets["config"] | {"condition": "text"}}
     limit = world.model.rgbd.text.cfg.max_len
     long = dataclasses.replace(LOOP, max_prompt_tokens=limit + 1)

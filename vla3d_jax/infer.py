@@ -63,7 +63,9 @@ class WorldModelConfig:
 
     goal_max_len: int = 48  # tokens a generated goal span answer may take (EOS included)
     action_units: int = 10  # K key-action units decoded per call
-    max_prompt_tokens: int = 64  # prompt ids (longer prompts are an error)
+    # Prompt ids (longer prompts are an error); None: the alignment run's
+    # LoaderConfig.max_prompt_tokens, the length its prompts were trained at.
+    max_prompt_tokens: int | None = None
     rgbd_steps: int | None = None  # DDIM steps of the RGB-D goal (None: the model's default)
     point_steps: int | None = None  # DDIM steps of the point goal (None: the model's default)
     # Guidance: RGB-D (image, text) scales and the point model's text scale (None: defaults).
@@ -72,7 +74,8 @@ class WorldModelConfig:
 
     def __post_init__(self):
         for field in ("goal_max_len", "action_units", "max_prompt_tokens"):
-            if getattr(self, field) < 2:
+            value = getattr(self, field)
+            if value is not None and value < 2:
                 raise ValueError(f"WorldModelConfig.{field} must be >= 2, got {self}")
         for field in ("rgbd_steps", "point_steps"):
             value = getattr(self, field)
@@ -396,6 +399,8 @@ class WorldModel(LoopHost):
         cfg: WorldModelConfig = WorldModelConfig(),
     ):
         run = assets["config"]
+        if cfg.max_prompt_tokens is None:
+            cfg = dataclasses.replace(cfg, max_prompt_tokens=run["loader"]["max_prompt_tokens"])
         enc = model.cfg.encoder
         super().__init__(
             tokenizer,
