@@ -68,14 +68,15 @@ wait
 # Phase 2, about 4 minutes, at once: the alignment run, the "Instruct-P2P* / Point-E*"
 # ablation (diffusion on its own text conditioning), the predicted-box ablation (the goal
 # prompt's instruction holds the objects' boxes, which the loop takes from its localisation
-# step; the main run's goal prompt has none), and the LLM's offline evaluation.
+# step; the main run's goal prompt has none: 8 more tokens per object, so its prompts may take
+# 96 tokens, which its world-model loop then uses too), and the LLM's offline evaluation.
 ALIGN=(--overwrite --loop.max-minutes 1.25 --optimizer.total-steps 800 --loop.num-steps 800
   --loop.eval-every 800 --loop.checkpoint-every 800 --eval-batches 1)
 job align_small 250 python -m experiments.align --config align_small "${ALIGN[@]}" &
 job align_text 250 python -m experiments.align --config align_small --condition text \
   --workdir runs/align_small_text "${ALIGN[@]}" &
 job align_boxes 250 python -m experiments.align --config align_small --goal-boxes prompt \
-  --workdir runs/align_small_boxes "${ALIGN[@]}" &
+  --workdir runs/align_small_boxes --loader.max-prompt-tokens 96 "${ALIGN[@]}" &
 job offline_llm 300 python -m experiments.evaluate --suite offline \
   --checkpoint runs/pretrain_small --out "$OUT/offline_llm" --overwrite &
 wait
