@@ -159,6 +159,14 @@ def test_missing_or_swapped_runs_are_clear_errors(world_model_runs, tmp_path):
     swapped = _cfg(world_model_runs, rgbd_workdir=str(world_model_runs / "point"))
     with pytest.raises(ValueError, match="swap"):
         align.load_sources(swapped)
+    # Longer prompts than the goal models' text conditioning reads: refused for a "text" run
+    # only (a projector run, e.g. with boxes in its goal prompts, never feeds them there).
+    src = align.load_sources(_cfg(world_model_runs))
+    longer = src.rgbd_cfg.text.max_len + 8
+    loader = dataclasses.replace(_cfg(world_model_runs).loader, max_prompt_tokens=longer)
+    align.load_sources(_cfg(world_model_runs, loader=loader))
+    with pytest.raises(ValueError, match=f"max_prompt_tokens={longer} exceeds the rgbd_workdir"):
+        align.load_sources(_cfg(world_model_runs, loader=loader, condition="text"))
     with pytest.raises(ValueError, match="condition"):
         align.AlignConfig(condition="clip")
     with pytest.raises(ValueError, match="goal_boxes"):

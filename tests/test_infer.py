@@ -150,6 +150,8 @@ def test_a_text_run_refuses_prompts_longer_than_its_goal_models_read(world):
     # By default the loop's prompts are as long as the alignment run trained them.
     assert LOOP.max_prompt_tokens is None
     assert world.max_prompt_tokens == world.assets["config"]["loader"]["max_prompt_tokens"]
+    with pytest.raises(ValueError, match="image_goal prompt is longer than the loop's max_prompt"):
+        world.prompts("image_goal", i=["open the drawer " * 40])
     assets = world.assets | {"config": world.assets["config"] | {"condition": "text"}}
     limit = world.model.rgbd.text.cfg.max_len
     long = dataclasses.replace(LOOP, max_prompt_tokens=limit + 1)

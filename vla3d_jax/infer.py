@@ -290,7 +290,14 @@ class LoopHost:
         if name == "o":
             values = [f"{tk.OBJ_START} {v.strip()} {tk.OBJ_END}" for v in values]
         texts = [PROMPTS[family].format(**{name: v.strip().rstrip(".")}) for v in values]
-        return self.tokenizer.encode_batch(texts, self.max_prompt_tokens)
+        try:
+            return self.tokenizer.encode_batch(texts, self.max_prompt_tokens)
+        except ValueError as err:
+            raise ValueError(
+                f"the {family} prompt is longer than the loop's max_prompt_tokens="
+                f"{self.max_prompt_tokens} ({err}); raise WorldModelConfig.max_prompt_tokens "
+                "(a 'text'-conditioned run cannot go past its goal models' text length)"
+            ) from None
 
     def _scene(self, scene: dict[str, Any], rows: int | None = None, what: str = "scene"):
         b = check_scene(len(self.views), self.image_size, scene, what)

@@ -158,10 +158,12 @@ def load_sources(cfg: AlignConfig) -> Sources:
                 f"AlignConfig.{field}={workdir!r} was trained with another tokenizer than the "
                 f"LLM ({cfg.llm_workdir}): train both stages on one dataset"
             )
-        if cfg.loader.max_prompt_tokens > mcfg.text.max_len:
+        # Only a "text" run feeds its prompts to the goal models' own text conditioning.
+        if cfg.condition == "text" and cfg.loader.max_prompt_tokens > mcfg.text.max_len:
             raise ValueError(
                 f"AlignConfig.loader.max_prompt_tokens={cfg.loader.max_prompt_tokens} exceeds the "
-                f"{field} text conditioner's max_len={mcfg.text.max_len}"
+                f"{field} text conditioner's max_len={mcfg.text.max_len}, which a 'text'-"
+                "conditioned run feeds the prompts to"
             )
         goals[kind] = (mcfg, ckpt_lib.restore_params_only(directory, step), assets)
     if cfg.loader.max_scenes != vcfg.max_scenes:
