@@ -302,17 +302,11 @@ def table(r: dict[str, Any]) -> str:
         r["action_token_accuracy"],
     )
     fmt = lambda d, k: f"{d[k]:.2f}" if k in d else "n/a"  # noqa: E731
-    cut = r.get("interrupted")
-    lines = [
-        *(
-            [
-                f"**Interrupted** after {cut['done']} of {cut['requested']} episodes: the tables "
-                "cover those.",
-                "",
-            ]
-            if cut
-            else []
-        ),  # fmt: skip
+    lines = []
+    if cut := r.get("interrupted"):
+        done, of = cut["done"], cut["requested"]
+        lines += [f"**Interrupted** after {done} of {of} episodes: the tables cover those.", ""]
+    lines += [
         f"episodes: {r['episodes']}; goal spans well formed: image {r['goal_span_ok']['image']:.2f}"
         f", pcd {r['goal_span_ok']['pcd']:.2f}",
         "",
