@@ -37,6 +37,7 @@ from vla3d_jax.eval.offline import OfflineConfig
 from vla3d_jax.export.policy import PolicyConfig
 from vla3d_jax.infer import WorldModelConfig
 from vla3d_jax.runtime import (
+    Partial,
     deferred_sigint,
     enable_compilation_cache,
     prepare_run_dir,
@@ -266,9 +267,9 @@ def main(cfg: Evaluate) -> dict[str, Any]:
     wall = time.time() - t0
     summary = result["summary"]
     done = len(result["index"])
-    interrupted = f"{done} of {total} {unit}s" if done < total else ""
-    if interrupted:
-        summary["interrupted"] = {"done": done, "requested": total}
+    cut = Partial(done, total, unit) if done < total else None
+    if cut:
+        summary["interrupted"] = cut.record()
     card = _card(cfg, ev, env, wall)
     if cfg.suite == "calvin":
         table = protocol.calvin_table([(ev.policy.name, summary)], paper=cfg.paper_rows)
@@ -289,12 +290,12 @@ def main(cfg: Evaluate) -> dict[str, Any]:
                                         result["success"], result["first"], result["diverged"],
                                         strict=True)
         ]  # fmt: skip
-    if interrupted:
-        extra = f"**Interrupted** after {interrupted}: the table covers those.\n\n" + extra
+    if cut:
+        extra = f"{cut.note()}\n\n" + extra
     paths = protocol.write_report(out, card, table, summary, extra)
     write_json(out / "episodes.json", episodes)
-    if interrupted:
-        raise KeyboardInterrupt(f"SIGINT: stopped after {interrupted}; partial results in {out}")
+    if cut:
+        raise cut.error(out)
     strips = _strips(cfg, ev, env, out)
     print(table)
     print(f"wrote {paths['markdown']}, {paths['json']}, {len(strips)} strips ({wall:.0f} s)")

@@ -31,7 +31,7 @@ def main(argv: list[str] | None = None) -> dict:
     rows = [r for r in read_metrics(cfg.workdir) if r.get("loss") is not None]
     curve = ", ".join(f"{r['step']}: {r['loss']:.4f}" for r in rows[:: max(1, len(rows) // 10)])
     print(f"training loss by step: {curve}")
-    if "eval/loss" not in final:  # --eval-batches 0
+    if not cfg.eval_batches:
         print(f"no held-out evaluation (eval_batches 0); checkpoints in {cfg.workdir}")
         return final
     print(f"held-out ({cfg.kind}, {cfg.eval_batches} val batches, {cfg.eval_steps} DDIM steps):")

@@ -47,6 +47,7 @@ from vla3d_jax.eval.actions import action_token_counts
 from vla3d_jax.infer import SCENE_FIELDS, WorldModel, WorldModelConfig, split_instruction
 from vla3d_jax.models.diffusion import goal_clouds
 from vla3d_jax.runtime import (
+    Partial,
     deferred_sigint,
     enable_compilation_cache,
     hardware,
@@ -204,8 +205,6 @@ def evaluate(
     counts: dict[str, int] = defaultdict(int)
     texts, panels, done = [], [], 0
     for start in range(0, len(episodes), cfg.batch_size):
-        if done and stop is not None and stop():
-            break
         chunk = episodes[start : start + cfg.batch_size]
         n = len(chunk)
         rows = chunk + [chunk[-1]] * (cfg.batch_size - n)  # pad to one batch shape
@@ -252,6 +251,8 @@ def evaluate(
             if len(panels) < cfg.strip_rows:
                 panels.append(_panels(wm, scene, goal, out, clouds, i))
         done += n
+        if stop is not None and stop():
+            break
     result = {k: sums[k] / counts[k] for k in sums if counts[k] and "actions_" not in k}
     actions = {
         name: 100.0 * sums[f"actions_{name}_correct"] / max(counts[f"actions_{name}_correct"], 1)
@@ -304,8 +305,7 @@ def table(r: dict[str, Any]) -> str:
     fmt = lambda d, k: f"{d[k]:.2f}" if k in d else "n/a"  # noqa: E731
     lines = []
     if cut := r.get("interrupted"):
-        done, of = cut["done"], cut["requested"]
-        lines += [f"**Interrupted** after {done} of {of} episodes: the tables cover those.", ""]
+        lines += [Partial(cut["done"], cut["requested"], "episode").note(), ""]
     lines += [
         f"episodes: {r['episodes']}; goal spans well formed: image {r['goal_span_ok']['image']:.2f}"
         f", pcd {r['goal_span_ok']['pcd']:.2f}",
@@ -347,9 +347,9 @@ def run(cfg: WorldModelRun, world: WorldModel | None = None) -> dict[str, Any]:
     t1 = time.time()
     with deferred_sigint() as sigint:  # Ctrl-C: stop after the batch, write what is done
         result = evaluate(wm, cfg, episodes, stop=lambda: sigint.requested)
-    interrupted = result["episodes"] < len(episodes)
-    if interrupted:
-        result["interrupted"] = {"done": result["episodes"], "requested": len(episodes)}
+    cut = Partial(result["episodes"], len(episodes), "episode")
+    if cut.done < cut.requested:
+        result["interrupted"] = cut.record()
     panels = result.pop("_panels")
     if panels:
         diffusion_eval.save_grid(panels, out / "goals.png")
@@ -366,11 +366,8 @@ def run(cfg: WorldModelRun, world: WorldModel | None = None) -> dict[str, Any]:
     write_json(out / "results.json", result)
     print(table(result))
     print(f"wrote {out / 'results.json'} and {out / 'goals.png'}")
-    if interrupted:
-        raise KeyboardInterrupt(
-            f"SIGINT: stopped after {result['episodes']} of {len(episodes)} episodes; partial "
-            f"results in {out}"
-        )
+    if "interrupted" in result:
+        raise cut.error(out)
     return result
 
 

@@ -2,6 +2,7 @@
 atomic JSON, the hardware a benchmark ran on, and SIGINT deferred to a safe point."""
 
 import contextlib
+import dataclasses
 import json
 import os
 import platform
@@ -69,6 +70,28 @@ def hardware() -> dict[str, Any]:
         "processor": platform.processor() or platform.machine(),
         "jax": jax.__version__,
     }
+
+
+@dataclasses.dataclass(frozen=True)
+class Partial:
+    """A command stopped by Ctrl-C after `done` of `requested` units (chains, episodes): the
+    words its report and its KeyboardInterrupt use, and the record its results keep."""
+
+    done: int
+    requested: int
+    unit: str
+
+    def __str__(self) -> str:
+        return f"{self.done} of {self.requested} {self.unit}s"
+
+    def record(self) -> dict[str, int]:
+        return {"done": self.done, "requested": self.requested}
+
+    def note(self) -> str:
+        return f"**Interrupted** after {self}: the tables cover those."
+
+    def error(self, out: str | os.PathLike) -> KeyboardInterrupt:
+        return KeyboardInterrupt(f"SIGINT: stopped after {self}; partial results in {out}")
 
 
 class StopRequest:
