@@ -2,9 +2,9 @@
 # The alignment stage's GPU results (the world-model issue) in one session of about 22 minutes
 # on one H100 or H200: a CALVIN-like and an RLBench-like dataset (one tokenizer); the LLM and
 # the three diffusion stages on both; the alignment run and its two ablations (diffusion on
-# its own text conditioning; the predicted boxes in the goal prompt) with the LLM's offline
-# evaluation; then the goal tables of the three runs per suite and the closed loops of both
-# suites with and without the imagined goal. Training stages stop at a time limit
+# its own text conditioning; the predicted boxes in the goal prompt); then the goal tables of
+# the three runs per suite and the closed loops of both suites with and without the imagined
+# goal. Training stages stop at a time limit
 # (`--loop.max-minutes`, counted after the first compiled step; the last step is saved): the
 # numbers are a first GPU table, not converged models. A job cut by its own time limit still
 # leaves a checkpoint (the loop saves on SIGINT), so the stages after it run on what it trained.
@@ -52,9 +52,9 @@ if [ ! -f data/rlbench/dataset_info.json ]; then
 fi
 
 # Phase 1, about 7 minutes: the RGB-D model, the LLM and the point model at once (each in its
-# own process).
-job diffusion_rgbd 420 python -m experiments.train_diffusion --config diffusion_rgbd_small \
-  --data "${DATA[@]}" --overwrite "${FEED[@]}" --loop.max-minutes 2 --optimizer.total-steps 1500 \
+# own process). The RGB-D model's limit leaves it 5 minutes to its first step.
+job diffusion_rgbd 450 python -m experiments.train_diffusion --config diffusion_rgbd_small \
+  --data "${DATA[@]}" --overwrite "${FEED[@]}" --loop.max-minutes 1.75 --optimizer.total-steps 1500 \
   --loop.num-steps 1500 --loop.checkpoint-every 1500 --eval-batches 0 &
 job pretrain_small 420 python -m experiments.pretrain --config pretrain_small --data "${DATA[@]}" \
   --workdir runs/pretrain_small --overwrite --loader.workers 2 --loop.max-minutes 3.5 \
@@ -66,10 +66,12 @@ job diffusion_point 420 python -m experiments.train_diffusion --config diffusion
 wait
 
 # Phase 2, about 4 minutes, at once: the alignment run, the "Instruct-P2P* / Point-E*"
-# ablation (diffusion on its own text conditioning), the predicted-box ablation (the goal
+# ablation (diffusion on its own text conditioning) and the predicted-box ablation (the goal
 # prompt's instruction holds the objects' boxes, which the loop takes from its localisation
 # step; the main run's goal prompt has none: 8 more tokens per object, so its prompts may take
-# 96 tokens, which its world-model loop then uses too), and the LLM's offline evaluation.
+# 96 tokens, which its world-model loop then uses too). The LLM's offline evaluation is left
+# to the backbone's job list (`accelerator_jobs.sh`): here it would share the GPU and the
+# host's cores with the three compiles of the critical path.
 ALIGN=(--overwrite --loop.max-minutes 1.25 --optimizer.total-steps 800 --loop.num-steps 800
   --loop.eval-every 800 --loop.checkpoint-every 800 --eval-batches 1)
 job align_small 250 python -m experiments.align --config align_small "${ALIGN[@]}" &
@@ -77,8 +79,6 @@ job align_text 250 python -m experiments.align --config align_small --condition 
   --workdir runs/align_small_text "${ALIGN[@]}" &
 job align_boxes 250 python -m experiments.align --config align_small --goal-boxes prompt \
   --workdir runs/align_small_boxes --loader.max-prompt-tokens 96 "${ALIGN[@]}" &
-job offline_llm 300 python -m experiments.evaluate --suite offline \
-  --checkpoint runs/pretrain_small --out "$OUT/offline_llm" --overwrite &
 wait
 
 # Phase 3, about 5 minutes, at once: the goal and localisation tables of the three alignment
@@ -90,7 +90,7 @@ for run in align_small align_small_text align_small_boxes; do
   (
     for d in "${DATA[@]}"; do
       name="world_model${run#align_small}_${d#data/}"  # world_model_calvin, world_model_text_...
-      job "$name" 210 python -m experiments.world_model --checkpoint "runs/$run" --data "$d" \
+      job "$name" 180 python -m experiments.world_model --checkpoint "runs/$run" --data "$d" \
         --out "$OUT/$name" --overwrite
     done
   ) &
