@@ -1,7 +1,9 @@
 # Sourced by the job scripts in this folder: `job NAME SECONDS COMMAND...` runs COMMAND under a
 # time limit (SIGINT first: a training run stops after the step in flight and saves it; SIGKILL
 # 90 s later), logs it to $OUT/NAME.log and notes its exit status and seconds in $OUT/jobs.txt.
-# With WANT set (" name1 name2 "), jobs not named in it are skipped.
+# With WANT set (" name1 name2 "), jobs not named in it are skipped. Python's output is
+# unbuffered, so a log shows how far a job got even when it is killed.
+export PYTHONUNBUFFERED=1
 job() {
   local name=$1 limit=$2
   shift 2

@@ -4,7 +4,11 @@ is compiled for the whole module (the recorder is shared per config)."""
 
 import dataclasses
 import json
+import multiprocessing
+import os
 import shutil
+import signal
+import time
 
 import jax
 import numpy as np
@@ -126,6 +130,14 @@ def test_loader_workers_resume_exactly_and_refuse_another_count(first):
         nxt = next(loader)
         loader.set_state(state)
         again = next(loader)
+        # A SIGINT reaches the workers too (Ctrl-C signals the process group): they leave it
+        # to this process, which decides when to stop, so the loader keeps giving batches.
+        for child in multiprocessing.active_children():
+            os.kill(child.pid, signal.SIGINT)
+        time.sleep(0.5)
+        assert all(child.is_alive() for child in multiprocessing.active_children())
+        for _ in range(4):
+            next(loader)
     for k in nxt:
         np.testing.assert_array_equal(nxt[k], again[k])
     # The workers' batches are records of the split (in another order than one process's).

@@ -14,6 +14,7 @@ filled in as if it were data.
 import dataclasses
 import json
 import math
+import signal
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -290,8 +291,18 @@ def make_dataset(
     batches = ds.to_iter_dataset(opts).batch(per_process, drop_remainder=True)
     if cfg.workers:
         mp = grain.MultiprocessingOptions(num_workers=cfg.workers, per_worker_buffer_size=2)
-        batches = batches.mp_prefetch(mp)
+        batches = batches.mp_prefetch(mp, worker_init_fn=_ignore_sigint)
     return batches
+
+
+def _ignore_sigint(worker_index: int, worker_count: int) -> None:
+    """Run in each loader worker process as it starts: a Ctrl-C (or a time limit's SIGINT),
+    which reaches the whole process group, is left to the training process, which finishes
+    the step in flight, checkpoints and then closes the loader, stopping the workers. A worker
+    that took the signal itself would die, and the training process would fail on its next
+    batch instead of saving."""
+    del worker_index, worker_count
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 class Loader:
