@@ -124,6 +124,36 @@ def test_init_sharded_parameters_are_born_sharded():
     assert nnx.merge(graphdef, state)(jnp.ones((2, 64))).shape == (2, 32)
 
 
+def test_jit_once_on_the_host_lays_out_the_same_values_on_the_same_shardings():
+    # The path an accelerator mesh takes (initialise on the host's CPU, then place), forced
+    # here on the fake CPU devices, against the mesh's own program.
+    mesh = sharding.make_mesh(MeshConfig(data=2, fsdp=4))
+    cfg = MeshConfig(fsdp=4, fsdp_min_size=4096)
+
+    def init(key):
+        return {"params": nnx.state(_MLP(nnx.Rngs(key))), "key": jax.random.split(key)}
+
+    key = jax.random.key(3)
+    shapes = jax.eval_shape(init, key)
+    shardings = {
+        "params": sharding.param_shardings(mesh, shapes["params"], cfg),
+        "key": sharding.replicated(mesh),
+    }
+    on_mesh = sharding.jit_once(init, mesh, shardings, on_host=False)(key)
+    via_host = sharding.jit_once(init, mesh, shardings, on_host=True)(key)
+    leaves = [jax.tree.leaves(x["params"]) for x in (on_mesh, via_host)]
+    for a, b in zip(*leaves, strict=True):
+        assert b.sharding == a.sharding and len(b.sharding.device_set) == 8
+        shapes_of = [{s.data.shape for s in x.addressable_shards} for x in (a, b)]
+        assert shapes_of[0] == shapes_of[1]
+        np.testing.assert_array_equal(a, b)
+    assert via_host["key"].sharding == on_mesh["key"].sharding
+    assert jnp.issubdtype(via_host["key"].dtype, jax.dtypes.prng_key)
+    np.testing.assert_array_equal(
+        jax.random.key_data(via_host["key"]), jax.random.key_data(on_mesh["key"])
+    )
+
+
 def _sgd_step(params, batch, lr=0.1):
     def loss_fn(p):
         return jnp.mean((batch["x"] @ p["w"] + p["b"] - batch["y"]) ** 2)

@@ -2,7 +2,9 @@
 
 Parallelism is plain `jax.jit` over a `("data", "fsdp")` mesh: batches shard their leading axis
 over both axes, parameters are replicated or FSDP-sharded by a size rule, and XLA inserts the
-collectives. Parameters are born sharded: `nnx.eval_shape` -> shardings -> `jit(out_shardings=)`.
+collectives. Parameters are born sharded: `nnx.eval_shape` -> shardings -> one initialising
+program (`jit_once`: on the host's CPU for an accelerator mesh) whose outputs each device gets
+only its slices of.
 """
 
 import dataclasses
@@ -142,10 +144,51 @@ def quick_compile_options(mesh: Mesh | None = None, quick: bool = True) -> dict[
     return {"xla_backend_optimization_level": 0} if quick and on_cpu else None
 
 
-def jit_once(fn: Callable, mesh: Mesh, out_shardings: Any) -> Callable:
-    """`jax.jit(fn, out_shardings=out_shardings)` for a program that runs once per process, such
-    as parameter initialisation, compiled with `quick_compile_options`."""
-    return jax.jit(fn, out_shardings=out_shardings, compiler_options=quick_compile_options(mesh))
+def jit_once(fn: Callable, mesh: Mesh, out_shardings: Any, on_host: bool | None = None) -> Callable:
+    """`fn` compiled for a program that runs once per process, such as parameter
+    initialisation; the call's outputs are laid out on `out_shardings` (a tree like them).
+
+    On a CPU mesh that is `jax.jit(fn, out_shardings=...)` with `quick_compile_options`. On an
+    accelerator mesh (`on_host` None, or True anywhere) the program is compiled and run on the
+    host's CPU the same way and its outputs copied onto their shardings, each device getting
+    only its own slices. Such a program (thousands of small random fills, one output each)
+    is all compile and almost no work; an accelerator's compiler spends far longer on it than
+    the host's with its optimisation off (on one H100 a goal model's state took three minutes
+    to be ready before its first step; BUILD_NOTES.md). The host holds the whole output for a
+    moment, and a seed gives the same values on every backend. Without a CPU backend
+    (`JAX_PLATFORMS` leaving it out) it runs on the mesh."""
+    if on_host is None:
+        on_host = mesh.devices.flat[0].platform != "cpu"
+    cpus = _host_cpus() if on_host else []
+    if not cpus:
+        options = quick_compile_options(mesh)
+        return jax.jit(fn, out_shardings=out_shardings, compiler_options=options)
+    host = jax.jit(
+        fn,
+        out_shardings=jax.sharding.SingleDeviceSharding(cpus[0]),
+        compiler_options={"xla_backend_optimization_level": 0},
+    )
+
+    def run(*args):
+        return jax.tree.map(_place, host(*jax.device_put(args, cpus[0])), out_shardings)
+
+    return run
+
+
+def _host_cpus() -> list[jax.Device]:
+    try:
+        return jax.local_devices(backend="cpu")
+    except RuntimeError:  # the CPU backend is not initialised
+        return []
+
+
+def _place(x: jax.Array, target: Any) -> jax.Array:
+    """A host array laid out on `target` (a sharding), each device taking its slices."""
+    if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+        data = _place(jax.random.key_data(x), target)
+        return jax.random.wrap_key_data(data, impl=jax.random.key_impl(x))
+    value = np.asarray(x)
+    return jax.make_array_from_callback(value.shape, target, lambda idx: value[idx])
 
 
 def init_sharded(

@@ -2,8 +2,9 @@
 
 The model's structure (`nnx.GraphDef`) stays outside as a static value; the state holds its
 arrays. Creation is shape-first: `jax.eval_shape` of the initialiser gives every leaf's shape,
-the size rule of `vla3d_jax.sharding` gives its sharding, and the real initialiser runs under
-`jit(out_shardings=...)`, so no device ever holds a whole FSDP-sharded parameter.
+the size rule of `vla3d_jax.sharding` gives its sharding, and the real initialiser runs once
+(`sharding.jit_once`: on the host's CPU for an accelerator mesh), each device receiving only its
+slices, so no device ever holds a whole FSDP-sharded parameter.
 """
 
 from collections.abc import Callable
