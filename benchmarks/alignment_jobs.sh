@@ -30,9 +30,10 @@ mkdir -p "$OUT"
 . benchmarks/job.sh
 export XLA_PYTHON_CLIENT_PREALLOCATE=false  # several processes share the GPU
 
-# The diffusion stages decode in loader worker processes: with the decoding threads inside the
-# training process, the autoencoder's loop spent 213 ms per step in the host call that queues
-# the step (3 ms waiting for the GPU), as the pretraining loop did before it had workers.
+# The diffusion and alignment stages decode in loader worker processes: with the decoding
+# threads inside the training process, the autoencoder's loop spent 213 ms per step in the host
+# call that queues the step (3 ms waiting for the GPU); with 3 workers, 13.5 ms (12.4 steps/s,
+# GPU-bound), and the RGB-D model ran 10 steps/s instead of 2.
 FEED=(--loader.workers 3 --loader.read-threads 4)
 
 # About 5.5 minutes: 384 + 128 episodes (on one H100, 512 + 192 took 186 + 113 s), the
@@ -72,7 +73,7 @@ wait
 # 96 tokens, which its world-model loop then uses too). The LLM's offline evaluation is left
 # to the backbone's job list (`accelerator_jobs.sh`): here it would share the GPU and the
 # host's cores with the three compiles of the critical path.
-ALIGN=(--overwrite --loop.max-minutes 1.25 --optimizer.total-steps 800 --loop.num-steps 800
+ALIGN=("${FEED[@]}" --overwrite --loop.max-minutes 1.25 --optimizer.total-steps 800 --loop.num-steps 800
   --loop.eval-every 800 --loop.checkpoint-every 800 --eval-batches 1)
 job align_small 250 python -m experiments.align --config align_small "${ALIGN[@]}" &
 job align_text 250 python -m experiments.align --config align_small --condition text \

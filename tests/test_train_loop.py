@@ -418,3 +418,39 @@ def test_means_are_weighted_by_their_counts_and_empty_ones_dropped():
         metrics_log.without_empty(batches[0]).keys()
         == metrics_log.weighted_mean([batches[0]]).keys()
     )
+
+
+def test_init_params_get_abstract_leaves_and_loaded_ones_skip_the_initialiser(tmp_path, mesh):
+    opt = make_optimizer(tiny_optimizer_config())
+    _, abstract, init = state_lib.abstract_state(MODEL.create, opt, mesh, jax.random.key(0))
+    fresh = init()
+    given = np.full(abstract.params["out"]["kernel"].shape, 0.5, np.float32)
+    sharding_of = abstract.params["out"]["kernel"].sharding
+    names = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_leaves_with_path(fresh.params)]
+    loaded = [
+        jax.device_put(given, sharding_of) if "'out'" in n and "kernel" in n else None
+        for n in names
+    ]
+    assert sum(x is not None for x in loaded) == 1
+    state = init(loaded)
+    np.testing.assert_array_equal(state.params["out"]["kernel"], given)
+    for n, a, b in zip(names, jax.tree.leaves(fresh), jax.tree.leaves(state), strict=False):
+        if "'out'" not in n or "kernel" not in n:
+            np.testing.assert_array_equal(a, b, err_msg=n)  # the model's own initialisation
+    for x, want in zip(jax.tree.leaves(state), jax.tree.leaves(abstract), strict=True):
+        assert x.sharding == want.sharding
+    with pytest.raises(ValueError, match="1 loaded entries for 4 parameter leaves"):
+        init(loaded[:1])
+
+    # In the loop: `init_params` sees the abstract leaves and sets the ones it loads.
+    seen = []
+
+    def init_params(params):
+        seen.extend(type(x) for x in jax.tree.leaves(params))
+        out = params["out"]["kernel"]
+        params["out"]["kernel"] = jax.device_put(np.full(out.shape, 0.5, out.dtype), out.sharding)
+        return params
+
+    _train(tmp_path, mesh, 1, init_params=init_params)
+    assert set(seen) == {jax.ShapeDtypeStruct}
+    np.testing.assert_allclose(_params(tmp_path)["out"]["kernel"], 0.5, atol=0.05)

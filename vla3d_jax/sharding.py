@@ -165,7 +165,7 @@ def jit_once(fn: Callable, mesh: Mesh, out_shardings: Any, on_host: bool | None 
         return jax.jit(fn, out_shardings=out_shardings, compiler_options=options)
     host = jax.jit(
         fn,
-        out_shardings=jax.sharding.SingleDeviceSharding(cpus[0]),
+        out_shardings=NamedSharding(Mesh(np.array(cpus[:1]), ("host",)), P()),
         compiler_options={"xla_backend_optimization_level": 0},
     )
 

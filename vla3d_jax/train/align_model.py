@@ -207,10 +207,11 @@ def load_pretrained(
     point: Mapping[str, Any],
     where: Mapping[str, str] | None = None,
 ) -> nnx.State:
-    """`params` (a fresh state on its shardings) with the pretrained weights: `llm` a
-    pretraining checkpoint's pure dict (encoder, qformer, t5), `rgbd` / `point` the diffusion
-    checkpoints' (looked up through LoRA wrappers, whose adapters keep their init, as does the
-    projector). A missing or misshapen weight raises, naming `where[part]` (e.g. its run)."""
+    """`params` (abstract leaves, or a fresh state, on their shardings) with the pretrained
+    weights placed on those shardings: `llm` a pretraining checkpoint's pure dict (encoder,
+    qformer, t5), `rgbd` / `point` the diffusion checkpoints' (looked up through LoRA wrappers,
+    whose adapters keep their init, as does the projector). A missing or misshapen weight
+    raises, naming `where[part]` (e.g. its run)."""
     where = dict(where or {})
     missing = [k for k in _LLM_PARTS if k not in llm]
     if missing:

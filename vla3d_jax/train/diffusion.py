@@ -223,9 +223,10 @@ def trainable_mask(kind: str, lora_rank: int) -> Callable[[Any], Any]:
 
 
 def load_into(params: Any, source: dict, where: str, only: tuple[str, ...] = ()) -> Any:
-    """`params` (an nnx.State on its shardings) with every leaf under `only` (all if empty)
-    replaced by the same-path array of the pure dict `source`; LoRA wrappers' `base` level is
-    looked through and adapters keep their init. A missing or misshapen leaf names `where`."""
+    """`params` (an nnx.State of abstract or concrete leaves on their shardings) with every
+    leaf under `only` (all if empty) replaced by the same-path array of the pure dict
+    `source`; LoRA wrappers' `base` level is looked through and adapters keep their init. A
+    missing or misshapen leaf names `where`."""
     flat = weights.flatten(source)
 
     def leaf(path, x):

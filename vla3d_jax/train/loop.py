@@ -108,6 +108,17 @@ def _stop_reason(sigint: bool, deadline: float | None) -> str | None:
     return (None, "max_minutes", "sigint")[code]
 
 
+def _loaded(init_params: Callable | None, abstract_params: Any) -> list | None:
+    """`init_params` applied to the abstract parameters, as `init`'s `loaded` list: the arrays
+    it set, None for the leaves it passed through."""
+    if init_params is None:
+        return None
+    given = jax.tree.leaves(init_params(abstract_params))
+    if len(given) != len(jax.tree.leaves(abstract_params)):
+        raise ValueError("init_params must return the parameters' tree, leaf for leaf")
+    return [None if isinstance(x, jax.ShapeDtypeStruct) else x for x in given]
+
+
 def _prepare(workdir: Path, resume: bool, overwrite: bool) -> None:
     """Every process checks the directory; process 0 clears our own outputs on overwrite."""
     runtime.prepare_run_dir(workdir, overwrite=overwrite, resume=resume)
@@ -179,9 +190,12 @@ def train(
     `resume` continues from the latest checkpoint in `workdir` if there is one (step,
     parameters, optimiser state, rng and data iterator state all restored) and else starts
     fresh; `overwrite` starts fresh in an existing directory, deleting its checkpoints and
-    logs. A directory holding files needs one or the other. `init_params` maps a fresh state's
-    parameters to the ones to start from (e.g. pretrained weights, placed on the given leaves'
-    shardings); it is not applied on resume. A SIGINT (Ctrl-C) stops the loop after the step
+    logs. A directory holding files needs one or the other. `init_params` sets the parameters a
+    fresh run starts from (e.g. pretrained weights): it gets them as abstract leaves
+    (`jax.ShapeDtypeStruct`s with their shardings) and returns the same tree with the leaves it
+    sets replaced by arrays on those shardings (`weights.placed_like`); the leaves it returns
+    as they were get the model's own initialisation, and only those are compiled and computed.
+    It is not applied on resume. A SIGINT (Ctrl-C) stops the loop after the step
     in flight (process 0's signal decides on a multi-process run); that state is checkpointed
     and KeyboardInterrupt raised. A second SIGINT, or a KeyboardInterrupt raised elsewhere
     (the data iterator, a thread), interrupts at once; the state is still checkpointed where
@@ -238,9 +252,7 @@ def train(
             if restored.data_state is not None:
                 train_iter.set_state(restored.data_state)
         else:
-            state = init()
-            if init_params is not None:
-                state = state.replace(params=init_params(state.params))
+            state = init(_loaded(init_params, abstract.params))
         step = _host_int(state.step)
         # The loop holds the state as its leaves (`TrainStep.flat`); `state_now()` rebuilds
         # the TrainState for what needs one (saving, evaluating).

@@ -61,11 +61,16 @@ def abstract_state(
     mesh: Mesh,
     rng: jax.Array,
     mesh_cfg: MeshConfig | None = None,
-) -> tuple[nnx.GraphDef, TrainState, Callable[[], TrainState]]:
+) -> tuple[nnx.GraphDef, TrainState, Callable[..., TrainState]]:
     """The model's graphdef, the train state as `jax.ShapeDtypeStruct`s carrying their
-    shardings (a restore target), and `init() -> TrainState`, which allocates it sharded.
+    shardings (a restore target), and `init(loaded=None) -> TrainState`, which allocates it
+    sharded.
 
-    Nothing is allocated. `rng` is a JAX PRNG key (typed or raw).
+    `loaded` is a list with one entry per parameter leaf (in `jax.tree.leaves(params)` order):
+    an array on the leaf's sharding that the state takes as it is (pretrained weights), or None
+    where the model's own initialiser runs. The initialisers of the loaded leaves drop out of
+    the compiled program, so a run that starts from trained weights does not compile them.
+    Nothing is allocated here. `rng` is a JAX PRNG key (typed or raw).
     """
     mesh_cfg = mesh_cfg or MeshConfig()
     if isinstance(rng, jax.Array) and not rng.is_fully_addressable:
@@ -73,10 +78,17 @@ def abstract_state(
     key_data = np.asarray(jax.random.key_data(rng))
     impl = jax.random.key_impl(rng) if jnp.issubdtype(rng.dtype, jax.dtypes.prng_key) else None
 
-    def init(data: jax.Array) -> TrainState:
+    def init_fn(data: jax.Array, loaded: list | None) -> TrainState:
         key = jax.random.wrap_key_data(data, impl=impl) if impl else data
         model = model_fn(nnx.Rngs(key))
         _, params, model_state = split_model(model)
+        if loaded is not None:
+            fresh, treedef = jax.tree.flatten(params)
+            if len(loaded) != len(fresh):
+                raise ValueError(f"{len(loaded)} loaded entries for {len(fresh)} parameter leaves")
+            params = treedef.unflatten(
+                [x if given is None else given for x, given in zip(fresh, loaded, strict=True)]
+            )
         return TrainState(
             step=jnp.zeros((), jnp.int32),
             params=params,
@@ -89,13 +101,17 @@ def abstract_state(
     abstract_model = nnx.eval_shape(lambda: model_fn(nnx.Rngs(0)))
     _check_no_rng_streams(abstract_model)
     graphdef, _, _ = split_model(abstract_model)
-    shapes = jax.eval_shape(init, key_data)
+    shapes = jax.eval_shape(init_fn, key_data, None)
     shardings = sharding.param_shardings(mesh, shapes, mesh_cfg)
     abstract = jax.tree.map(
         lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh), shapes, shardings
     )
-    jitted = sharding.jit_once(init, mesh, shardings)
-    return graphdef, abstract, lambda: jitted(key_data)
+    jitted = sharding.jit_once(init_fn, mesh, shardings)
+
+    def init(loaded: list | None = None) -> TrainState:
+        return jitted(key_data, loaded)
+
+    return graphdef, abstract, init
 
 
 def state_shardings(abstract: TrainState) -> TrainState:
