@@ -434,9 +434,11 @@ def test_init_params_get_abstract_leaves_and_loaded_ones_skip_the_initialiser(tm
     assert sum(x is not None for x in loaded) == 1
     state = init(loaded)
     np.testing.assert_array_equal(state.params["out"]["kernel"], given)
-    for n, a, b in zip(names, jax.tree.leaves(fresh), jax.tree.leaves(state), strict=False):
+    pairs = zip(names, jax.tree.leaves(fresh.params), jax.tree.leaves(state.params), strict=True)
+    for n, a, b in pairs:
         if "'out'" not in n or "kernel" not in n:
             np.testing.assert_array_equal(a, b, err_msg=n)  # the model's own initialisation
+    assert int(state.step) == 0 and not any(np.any(x) for x in jax.tree.leaves(state.opt_state))
     for x, want in zip(jax.tree.leaves(state), jax.tree.leaves(abstract), strict=True):
         assert x.sharding == want.sharding
     with pytest.raises(ValueError, match="1 loaded entries for 4 parameter leaves"):

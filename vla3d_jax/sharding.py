@@ -151,18 +151,18 @@ def jit_once(fn: Callable, mesh: Mesh, out_shardings: Any, on_host: bool | None 
     On a CPU mesh that is `jax.jit(fn, out_shardings=...)` with `quick_compile_options`. On an
     accelerator mesh (`on_host` None, or True anywhere) the program is compiled and run on the
     host's CPU the same way and its outputs copied onto their shardings, each device getting
-    only its own slices. Such a program (thousands of small random fills, one output each)
-    is all compile and almost no work; an accelerator's compiler spends far longer on it than
-    the host's with its optimisation off (on one H100 a goal model's state took three minutes
-    to be ready before its first step; BUILD_NOTES.md). The host holds the whole output for a
-    moment, and a seed gives the same values on every backend. Without a CPU backend
-    (`JAX_PLATFORMS` leaving it out) it runs on the mesh."""
+    only its own slices. Such a program (thousands of small random fills, one output each) is
+    nearly all compile: on one H100 a goal model's state took three minutes to be ready, 19 s
+    once its programs were in the compilation cache (BUILD_NOTES.md). The host holds the whole
+    output for a moment, and a seed gives the same values on every backend. It runs on the mesh
+    instead without a CPU backend (`JAX_PLATFORMS` leaving it out) and for arguments that are
+    not all on this process (the global arrays of a multi-process run)."""
+    on_mesh = jax.jit(fn, out_shardings=out_shardings, compiler_options=quick_compile_options(mesh))
     if on_host is None:
         on_host = mesh.devices.flat[0].platform != "cpu"
     cpus = _host_cpus() if on_host else []
     if not cpus:
-        options = quick_compile_options(mesh)
-        return jax.jit(fn, out_shardings=out_shardings, compiler_options=options)
+        return on_mesh
     host = jax.jit(
         fn,
         out_shardings=NamedSharding(Mesh(np.array(cpus[:1]), ("host",)), P()),
@@ -170,6 +170,8 @@ def jit_once(fn: Callable, mesh: Mesh, out_shardings: Any, on_host: bool | None 
     )
 
     def run(*args):
+        if not all(getattr(x, "is_fully_addressable", True) for x in jax.tree.leaves(args)):
+            return on_mesh(*args)
         return jax.tree.map(_place, host(*jax.device_put(args, cpus[0])), out_shardings)
 
     return run
