@@ -9,15 +9,16 @@
 # numbers are a first GPU table, not converged models. A job cut by its own time limit still
 # leaves a checkpoint (the loop saves on SIGINT), so the stages after it run on what it trained.
 #
-# The order follows the critical path, the autoencoder -> RGB-D model chain: on one H100 alone,
-# the autoencoder took about 70 s to its first step and the RGB-D model about 3 minutes, and
-# sharing the GPU stretches both (processes on one GPU take turns on it, and their compiles
-# share the host's cores: with three training processes the autoencoder did not reach its
-# first step in 4 minutes). So the autoencoder trains on the CALVIN-like data alone, beside the
-# generation of the RLBench-like data (GPU-bound, while the autoencoder's compile is
-# host-bound); the RGB-D model starts as soon as it is saved, beside the LLM and the point
-# model; neither diffusion stage of the chain evaluates itself (the world-model tables measure
-# the goals).
+# The order follows the critical path, the autoencoder -> RGB-D model chain: on one H100 the
+# autoencoder took about 90 s to its first step and the RGB-D model 5.5 minutes beside two
+# other stages (3 minutes of it building its state: the initialisation of every parameter,
+# compiled on the GPU; since then trained weights skip their initialisers and accelerator
+# meshes initialise on the host, not yet timed on a GPU), and sharing the GPU stretches both
+# (processes on one GPU take turns on it, and their compiles share the host's cores). So the
+# autoencoder trains on the CALVIN-like data alone, beside the generation of the RLBench-like
+# data (GPU-bound, while the autoencoder's compile is host-bound); the RGB-D model starts as
+# soon as it is saved, beside the LLM and the point model; neither diffusion stage of the
+# chain evaluates itself (the world-model tables measure the goals).
 #
 #     bash benchmarks/alignment_jobs.sh [OUT]      # default OUT: runs/alignment
 #
