@@ -344,6 +344,17 @@ def test_held_out_evaluation_is_logged(tmp_path, mesh):
     assert set(final) >= {"loss", "mae", "eval/loss", "eval/mae"}
 
 
+def test_the_last_step_is_saved_before_its_evaluation(tmp_path, mesh):
+    # An evaluation that never returns (here: fails) leaves the trained state on disk; a run
+    # killed outright while compiling its evaluation gets no chance to save afterwards.
+    def failing_eval(graphdef, state):
+        raise RuntimeError("evaluation failed")
+
+    with pytest.raises(RuntimeError, match="evaluation failed"):
+        _train(tmp_path, mesh, 3, eval_fn=failing_eval)
+    assert checkpoint.Checkpointer(tmp_path / loop.CHECKPOINT_DIR).all_steps() == [2, 3]
+
+
 def test_iterator_without_state_is_refused(tmp_path, mesh):
     with pytest.raises(TypeError, match="get_state.*lacks get_state, set_state"):
         _train(tmp_path, mesh, 1, it=iter([{"x": np.zeros((16, 4))}]))

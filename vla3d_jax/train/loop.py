@@ -362,12 +362,14 @@ def train(
                         f"are those after step {step - streak}. Lower the learning rate, set "
                         "grad_clip_norm, or check the data."
                     )
+                # Saved before its evaluation: a run killed while evaluating (a cold compile
+                # past a time limit) keeps what it trained.
+                save(force=last)
                 eval_due = loop_cfg.eval_every and step % loop_cfg.eval_every == 0
                 if eval_fn is not None and (eval_due or last):
                     results = dict(eval_fn(graphdef, state_now()))
                     writer.write(step, results, prefix="eval/")
                     final |= {f"eval/{k}": float(v) for k, v in results.items()}
-                save(force=last)
         except KeyboardInterrupt:
             if not saved_on_stop and not any(x.is_deleted() for x in leaves):
                 save(force=True)  # the Checkpointer's close waits for it to be written
