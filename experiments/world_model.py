@@ -347,8 +347,9 @@ def run(cfg: WorldModelRun, world: WorldModel | None = None) -> dict[str, Any]:
     t1 = time.time()
     with deferred_sigint() as sigint:  # Ctrl-C: stop after the batch, write what is done
         result = evaluate(wm, cfg, episodes, stop=lambda: sigint.requested)
-    cut = Partial(result["episodes"], len(episodes), "episode")
-    if cut.done < cut.requested:
+    done = result["episodes"]
+    cut = Partial(done, len(episodes), "episode") if done < len(episodes) else None
+    if cut:
         result["interrupted"] = cut.record()
     panels = result.pop("_panels")
     if panels:
@@ -366,7 +367,7 @@ def run(cfg: WorldModelRun, world: WorldModel | None = None) -> dict[str, Any]:
     write_json(out / "results.json", result)
     print(table(result))
     print(f"wrote {out / 'results.json'} and {out / 'goals.png'}")
-    if "interrupted" in result:
+    if cut:
         raise cut.error(out)
     return result
 

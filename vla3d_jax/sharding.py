@@ -172,7 +172,7 @@ def jit_once(fn: Callable, mesh: Mesh, out_shardings: Any, on_host: bool | None 
     def run(*args):
         if not all(getattr(x, "is_fully_addressable", True) for x in jax.tree.leaves(args)):
             return on_mesh(*args)
-        return jax.tree.map(_place, host(*jax.device_put(args, cpus[0])), out_shardings)
+        return jax.tree.map(place, host(*jax.device_put(args, cpus[0])), out_shardings)
 
     return run
 
@@ -184,10 +184,12 @@ def _host_cpus() -> list[jax.Device]:
         return []
 
 
-def _place(x: jax.Array, target: Any) -> jax.Array:
-    """A host array laid out on `target` (a sharding), each device taking its slices."""
+def place(x: Any, target: Any) -> jax.Array:
+    """A host array (numpy, or a jax array on the host) laid out on `target` (a sharding),
+    each device taking only its slices; on a multi-process run every process passes the same
+    value. PRNG key arrays keep their key type."""
     if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
-        data = _place(jax.random.key_data(x), target)
+        data = place(jax.random.key_data(x), target)
         return jax.random.wrap_key_data(data, impl=jax.random.key_impl(x))
     value = np.asarray(x)
     return jax.make_array_from_callback(value.shape, target, lambda idx: value[idx])

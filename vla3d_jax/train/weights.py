@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vla3d_jax import sharding
 from vla3d_jax.models import freeze
 
 
@@ -46,8 +47,7 @@ def placed_like(value: np.ndarray, x: Any, where: str, key: tuple[str, ...]) -> 
             f"{where}: parameter {'/'.join(key)} has shape {value.shape}, this model "
             f"{x.shape} (another preset?)"
         )
-    value = value.astype(x.dtype)
-    return jax.make_array_from_callback(x.shape, x.sharding, lambda idx: value[idx])
+    return sharding.place(value.astype(x.dtype), x.sharding)
 
 
 def restored(state: Any, flat: Mapping[tuple[str, ...], np.ndarray], where: str) -> Any:
