@@ -58,8 +58,8 @@ fi
 job diffusion_rgbd 450 python -m experiments.train_diffusion --config diffusion_rgbd_small \
   --data "${DATA[@]}" --overwrite "${FEED[@]}" --loop.max-minutes 1.75 --optimizer.total-steps 1500 \
   --loop.num-steps 1500 --loop.checkpoint-every 1500 --eval-batches 0 &
-job pretrain_small 420 python -m experiments.pretrain --config pretrain_small --data "${DATA[@]}" \
-  --workdir runs/pretrain_small --overwrite --loader.workers 2 --loop.max-minutes 3.5 \
+job pretrain_small 390 python -m experiments.pretrain --config pretrain_small --data "${DATA[@]}" \
+  --workdir runs/pretrain_small --overwrite --loader.workers 2 --loop.max-minutes 3 \
   --optimizer.total-steps 3000 --loop.num-steps 3000 --loop.eval-every 3000 \
   --loop.checkpoint-every 3000 &
 job diffusion_point 420 python -m experiments.train_diffusion --config diffusion_point_small \
@@ -67,7 +67,9 @@ job diffusion_point 420 python -m experiments.train_diffusion --config diffusion
   --loop.num-steps 1500 --loop.eval-every 1500 --loop.checkpoint-every 1500 &
 wait
 
-# Phase 2, about 4 minutes, at once: the alignment run, the "Instruct-P2P* / Point-E*"
+# Phase 2, about 6 minutes, at once (each run's step compiles the LLM and both goal models
+# together: on the 2-core CPU development machine the state of `align_small` was ready at 16 s and
+# its first step done at 100 s): the alignment run, the "Instruct-P2P* / Point-E*"
 # ablation (diffusion on its own text conditioning) and the predicted-box ablation (the goal
 # prompt's instruction holds the objects' boxes, which the loop takes from its localisation
 # step; the main run's goal prompt has none: 8 more tokens per object, so its prompts may take
@@ -76,10 +78,10 @@ wait
 # host's cores with the three compiles of the critical path.
 ALIGN=("${FEED[@]}" --overwrite --loop.max-minutes 1.25 --optimizer.total-steps 800 --loop.num-steps 800
   --loop.eval-every 800 --loop.checkpoint-every 800 --eval-batches 1)
-job align_small 250 python -m experiments.align --config align_small "${ALIGN[@]}" &
-job align_text 250 python -m experiments.align --config align_small --condition text \
+job align_small 420 python -m experiments.align --config align_small "${ALIGN[@]}" &
+job align_text 420 python -m experiments.align --config align_small --condition text \
   --workdir runs/align_small_text "${ALIGN[@]}" &
-job align_boxes 250 python -m experiments.align --config align_small --goal-boxes prompt \
+job align_boxes 420 python -m experiments.align --config align_small --goal-boxes prompt \
   --workdir runs/align_small_boxes --loader.max-prompt-tokens 96 "${ALIGN[@]}" &
 wait
 

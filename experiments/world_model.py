@@ -213,13 +213,14 @@ def evaluate(
         out = wm.run_loop(scene, instructions, seed=cfg.seed)
         oracle = wm.act(scene, instructions, goal)
         for i, ep in enumerate(chunk):
-            truth = [o.box for o in tk.parse_objects(ep["instruction"]).unwrap()]
-            keep = [k for k, b in enumerate(truth) if b is not None]
-            loc_ious += _iou_rows([out["boxes"][i][k] for k in keep], [truth[k] for k in keep])
-            written = tk.parse_objects(out["image_text"][i])
+            # Boxes in the run's own workspace, as the loop's localisation step decodes them.
+            truth = tk.parse_objects(ep["instruction"], wm.box_bounds).unwrap()
+            keep = [k for k, o in enumerate(truth) if o.box is not None]
+            loc_ious += _iou_rows([out["boxes"][i][k] for k in keep], [truth[k].box for k in keep])
+            written = tk.parse_objects(out["image_text"][i], wm.box_bounds)
             if written.ok:
                 spans = {o.noun: o.box for o in written.value if o.box is not None}
-                for o in tk.parse_objects(ep["instruction"]).unwrap():
+                for o in truth:
                     if o.box is not None and o.noun in spans:
                         span_ious += _iou_rows([spans[o.noun]], [o.box])
             texts.append({

@@ -96,6 +96,32 @@ def test_experiment_writes_results(world_model_runs, world, tmp_path):
     assert "| goal metric | imagined | copy initial |" in wm_exp.table(result)
 
 
+def test_boxes_are_scored_in_the_runs_workspace(world_model_runs, world, episodes, monkeypatch):
+    """A loop whose localisation step and goal span give back the true boxes scores IoU 100: the
+    truth is read in the run's own workspace, as the loop decodes its boxes (it was read in the
+    default 1 m box, which scored every box of a sim run 0)."""
+    bounds, default = world.box_bounds, tk.DEFAULT_BOX_BOUNDS
+    assert not np.allclose((*bounds.lo, *bounds.hi), (*default.lo, *default.hi))
+    lo, hi = np.asarray(bounds.lo), np.asarray(bounds.hi)
+    box = np.concatenate([lo + 0.2 * (hi - lo), lo + 0.5 * (hi - lo)])  # not a flat box
+    text = ground("open <obj> the drawer </obj>", [box], bounds)
+    episodes = [dict(ep, instruction=text) for ep in episodes]
+    real = world.run_loop
+
+    def run_loop(scene, instructions, seed=0):
+        out = real(scene, instructions, seed=seed)
+        out["boxes"] = [[o.box for o in tk.parse_objects(t, bounds).unwrap()] for t in instructions]
+        out["image_text"] = list(instructions)  # the goal span repeats the grounded instruction
+        return out
+
+    monkeypatch.setattr(world, "run_loop", run_loop)
+    args = ["--checkpoint", str(world_model_runs / "align"), "--batch-size", "2", *LOOP_ARGS]
+    result = wm_exp.evaluate(world, tyro.cli(wm_exp.WorldModelRun, args=args), episodes)
+    assert result["localization"]["n"] == result["goal_span_boxes"]["n"] == len(episodes)
+    assert result["localization"]["IoU"] == pytest.approx(100.0)
+    assert result["goal_span_boxes"]["IoU"] == pytest.approx(100.0)
+
+
 def test_experiment_interrupted_writes_the_batches_done(world_model_runs, world, tmp_path,
                                                         monkeypatch):  # fmt: skip
     """Ctrl-C in the first of two batches: that batch finishes, its episodes are written with
