@@ -9,12 +9,13 @@
 # numbers are a first GPU table, not converged models. A job cut by its own time limit still
 # leaves a checkpoint (the loop saves on SIGINT), so the stages after it run on what it trained.
 #
-# The order follows the critical path, the autoencoder -> RGB-D model chain: on one H100 the
-# autoencoder took about 90 s to its first step and the RGB-D model 5.5 minutes beside two
-# other stages (3 minutes of it building its state: the initialisation of every parameter,
-# compiled on the GPU; since then trained weights skip their initialisers and accelerator
-# meshes initialise on the host, not yet timed on a GPU), and sharing the GPU stretches both
-# (processes on one GPU take turns on it, and their compiles share the host's cores). So the
+# On one H100 (second session of 2026-12-25) the whole list took 19.6 minutes; BUILD_NOTES.md,
+# "The alignment tables on one H100", has the results. The order follows the critical path,
+# the autoencoder -> RGB-D model chain: there the autoencoder's first step came at 48 s and the
+# RGB-D model's at 230 s beside two other stages (its state was ready at 18 s: trained weights
+# skip their initialisers and accelerator meshes initialise on the host; before that, building
+# the state alone took 3 minutes), and sharing the GPU stretches both (processes on one GPU
+# take turns on it, and their compiles share the host's cores). So the
 # autoencoder trains on the CALVIN-like data alone, beside the generation of the RLBench-like
 # data (GPU-bound, while the autoencoder's compile is host-bound); the RGB-D model starts as
 # soon as it is saved, beside the LLM and the point model; neither diffusion stage of the
