@@ -46,12 +46,10 @@ job offline_3d_2048 400 python -m experiments.evaluate --suite offline \
 job offline_2d_2048 400 python -m experiments.evaluate --suite offline \
   --checkpoint runs/pretrain_small_2d --offline.max-samples 2048 --out "$OUT/offline_2d_2048" &
 wait
-# The leading-axis layout rendered 2.07x as fast, but the whole env bench did not finish within
-# 150 s with it (the minor axis: about 100 s): which program is slow, compile or run?
-# Control with render alone first (the suspect: its program compiled in 48 s with the minor axis).
-job env_leading_cr 420 python -m experiments.bench env --batch-sizes 4096 --no-gl \
-  --parts control_render --camera-backend flat --flat-geoms-leading \
-  --json "$OUT/env_leading_cr_4096.json"
+# The whole env table at batch 4096 with the flat caster's geoms on the leading axis (now its
+# only layout): alone, control with render compiled in 63 s and rendering 3 s on one H100.
+job env_4096 420 python -m experiments.bench env --batch-sizes 4096 --no-gl \
+  --camera-backend flat --json "$OUT/env_4096.json"
 job train_b256 300 python -m experiments.bench train --sampler voxel --batch-size 256 --recon.weight 1 \
   --json "$OUT/train_b256.json"
 # The behaviour-cloning baseline rows of both suites (it records and trains on its own demos).

@@ -275,20 +275,15 @@ def _nearest(a, b):
     return jnp.where(take, b[0], a[0]), jnp.where(take, b[1], a[1])
 
 
-# Where the flat caster puts the geoms of its [pixels, geoms] tests: False, the minor axis (each
-# pixel's geoms reduced as a row); True, the leading axis (reduced as columns, one pixel per
-# lane on a GPU). Same results either way (a test); which is faster on a GPU is not measured
-# yet, so it is a switch of the benchmark (`bench env --flat-geoms-leading`), read when a
-# render is traced.
-FLAT_GEOMS_LEADING = False
-
-
 def _cast_flat(camera: "Camera", m: mjx.Model, d: mjx.Data, pnt, rot, vec, bounds):
     """The fused caster's tests of every pixel against every visible geom, nothing culled, in
     shapes that XLA fuses on a GPU. Per geom type, the rays against all its geoms are one
-    elementwise [P, G] program that a single variadic `lax.reduce` over the geoms turns into the
-    nearest hit per pixel, so the [P, G] values need never be stored. The normal is then worked
-    out for each pixel's nearest geom only. Meshes are tested geom by geom as in `_cast_fused`.
+    elementwise [G, P] program that a single variadic `lax.reduce` over the geoms (the leading
+    axis: on a GPU one pixel per lane, looping over the geoms) turns into the nearest hit per
+    pixel, so the [G, P] values need never be stored. With the geoms on the minor axis instead
+    (rows of 5-20 geoms per pixel) one H100 rendered 76k frames/s, against 151k this way. The
+    normal is then worked out for each pixel's nearest geom only. Meshes are tested geom by geom
+    as in `_cast_fused`.
 
     Ties go to the geom earlier in `_geom_groups` order (by type, then id), as in `_cast_fused`:
     the types are combined in that order taking strictly nearer hits, and meshes come last."""
@@ -301,17 +296,13 @@ def _cast_flat(camera: "Camera", m: mjx.Model, d: mjx.Data, pnt, rot, vec, bound
             meshes.append(xs)
             continue
         kinds.append(kind)
-        ids, rot_g, pos_g, size_g = (jnp.asarray(x) for x in xs)  # [G], [G, 3, 3], [G, 3] x 2
-        lead = FLAT_GEOMS_LEADING  # tests as [G, P] reduced over axis 0, else [P, G] over 1
-        if lead:
-            rot_g, pos_g, size_g, ids = (x[:, None] for x in (rot_g, pos_g, size_g, ids))
-        p = _to_frame(rot_g, [pnt[j] - pos_g[..., j] for j in range(3)])  # 3 x [G] or [G, 1]
-        v = _to_frame(rot_g, [x[None, :] if lead else x[:, None] for x in vec_c])  # 3 x [G, P]
-        t = _hit_primitive(kind, [size_g[..., i] for i in range(3)], p, v)  # or 3 x [P, G]
-        axis = 0 if lead else 1
+        ids, rot_g, pos_g, size_g = (jnp.asarray(x)[:, None] for x in xs)  # [G, 1, ...]
+        p = _to_frame(rot_g, [pnt[j] - pos_g[..., j] for j in range(3)])  # 3 x [G, 1]
+        v = _to_frame(rot_g, [x[None, :] for x in vec_c])  # 3 x [G, P]
+        t = _hit_primitive(kind, [size_g[..., i] for i in range(3)], p, v)
         t = jnp.broadcast_to(t, v[0].shape)
         init = (jnp.array(jnp.inf, t.dtype), jnp.array(np.iinfo(np.int32).max, jnp.int32))
-        near = jax.lax.reduce((t, jnp.broadcast_to(ids, t.shape)), init, _nearest, (axis,))
+        near = jax.lax.reduce((t, jnp.broadcast_to(ids, t.shape)), init, _nearest, (0,))
         take = near[0] < dist  # only strictly nearer: ties stay with the earlier type
         dist, geom = jnp.where(take, near[0], dist), jnp.where(take, near[1], geom)
     # The nearest geom's normal, from its type's test redone on that geom at the hit distance.

@@ -61,7 +61,6 @@ class EnvBench:
     width: int = 128  # image columns per view
     camera_backend: str = "auto"  # caster: "auto" (fused on CPU, else flat), "fused", "flat", "mjx"
     camera_tile: int = 16  # pixel tile side the fused caster culls geoms against (0: whole view)
-    flat_geoms_leading: bool = False  # flat caster: geoms on the leading axis (raycast module)
     parts: tuple[str, ...] = ("physics", "control", "control_render", "render")  # what to time
     gl: bool = True  # also time mujoco.Renderer (headless through EGL where it is installed)
     gl_frames: int = 40  # frames rendered by mujoco.Renderer per view
@@ -126,7 +125,7 @@ def bench_env(cfg: EnvBench) -> dict[str, Any]:
     from mujoco import mjx
 
     from envs_mjx import camera as camera_lib
-    from envs_mjx import control, raycast
+    from envs_mjx import control
     from envs_mjx import scene as scene_lib
 
     scene = scene_lib.load_scene(cfg.scene)
@@ -136,7 +135,6 @@ def bench_env(cfg: EnvBench) -> dict[str, Any]:
     unknown = set(cfg.parts) - set(_PARTS)
     if unknown:
         raise SystemExit(f"--parts: unknown {sorted(unknown)}; choose from {list(_PARTS)}")
-    raycast.FLAT_GEOMS_LEADING = cfg.flat_geoms_leading
     cam = camera_lib.CameraConfig(
         height=cfg.height, width=cfg.width, backend=cfg.camera_backend, tile=cfg.camera_tile
     ).create(scene.mj_model, scene.geom_object)

@@ -434,12 +434,9 @@ def cast_views(camera: cam.Camera, mx: mjx.Model, data: mjx.Data, backend: str):
     return jax.tree.map(np.asarray, jax.jit(jax.vmap(one))(data))
 
 
-@pytest.mark.parametrize("geoms_leading", [False, True])
-def test_flat_caster_matches_fused(scene, batch, geoms_leading, monkeypatch):
-    """The flat caster's distances, geom ids and normals are the fused caster's, with the geoms
-    on either axis of its tests: on the test scene (meshes and misses included), and where
-    coincident twins tie (the lower id wins)."""
-    monkeypatch.setattr(raycast, "FLAT_GEOMS_LEADING", geoms_leading)
+def test_flat_caster_matches_fused(scene, batch):
+    """The flat caster's distances, geom ids and normals are the fused caster's: on the test
+    scene (meshes and misses included), and where coincident twins tie (the lower id wins)."""
     m, mx, _, _ = scene
     _, data, _ = batch
     twins = mujoco.MjModel.from_xml_string(TWINS)
