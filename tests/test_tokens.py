@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from vla3d_jax import tokens
+from vla3d_jax import geometry, tokens
 from vla3d_jax.testing import assert_lowers
 
 SETTINGS = settings(derandomize=True, database=None, max_examples=40, deadline=None)
@@ -83,7 +83,28 @@ def test_box_round_trip(u, spaced):
     text = encoded.text.replace("><", "> <") if spaced else encoded.text
     decoded = tokens.parse_box(text).unwrap()
     assert decoded.shape == (6,)
-    assert np.all(np.abs(decoded - box) <= np.tile(half_bin(BOX.lo, BOX.hi), 2))
+    # The bins enclose the box, each corner within a bin (an axis thinner than a bin is widened
+    # to one), and encode to themselves again.
+    width, eps = np.tile((hi - lo) / (tokens.NUM_BINS - 1), 2), 1e-5
+    assert np.all(decoded[:3] <= box[:3] + eps) and np.all(decoded[3:] >= box[3:] - eps)
+    assert np.all(np.abs(decoded - box) <= width + eps) and np.all(decoded[3:] > decoded[:3])
+    assert tokens.encode_box(decoded).text == encoded.text
+
+
+def test_thin_boxes_keep_a_volume():
+    """A box thinner than a bin, a point, or one at the workspace's top corner spans one bin per
+    axis, so its IoU with itself is 1 (a flat box's would be 0)."""
+    lo, hi = np.array(BOX.lo), np.array(BOX.hi)
+    for box in (
+        [0.1, 0.1, 0.1, 0.1, 0.1, 0.1],
+        [*hi, *hi],
+        [*lo, *lo],
+        [0.0, 0.0, 0.5, 0.001, 0.0, 0.5],
+    ):
+        bins, _ = tokens.quantize_boxes(np.asarray(box, np.float32), BOX)
+        assert np.all(np.asarray(bins[3:]) - np.asarray(bins[:3]) == 1), (box, bins)
+        decoded = tokens.dequantize_boxes(bins, BOX)
+        assert float(geometry.box_iou(decoded, decoded)) == pytest.approx(1.0)
 
 
 action = st.tuples(*[unit] * 3, *[st.floats(-10, 10)] * 3, unit)

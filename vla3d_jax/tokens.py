@@ -151,12 +151,18 @@ def quantize(
     values: [..., D]; lo, hi: [D] or scalars (static). Returns bins [..., D] int32 and
     out_of_bounds [..., D] bool, true where a value was clipped or is NaN (NaN gets bin 0).
     """
+    scaled, out_of_bounds = _scaled(values, lo, hi, num_bins)
+    return jnp.round(scaled).astype(jnp.int32), out_of_bounds
+
+
+def _scaled(values: ArrayLike, lo: ArrayLike, hi: ArrayLike, num_bins: int):
+    """Values clipped to [lo, hi] in bin units, [0, num_bins - 1], and where they were clipped."""
     values = jnp.asarray(values, jnp.float32)
     lo, hi = _bounds_arrays(values, lo, hi, num_bins)
     nan = jnp.isnan(values)
     out_of_bounds = nan | (values < lo) | (values > hi)
     unit = (jnp.clip(jnp.where(nan, lo, values), lo, hi) - lo) / (hi - lo)
-    return jnp.round(unit * (num_bins - 1)).astype(jnp.int32), out_of_bounds
+    return unit * (num_bins - 1), out_of_bounds
 
 
 def dequantize(
@@ -168,10 +174,26 @@ def dequantize(
     return lo + bins.astype(jnp.float32) / (num_bins - 1) * (hi - lo)
 
 
+# Slack, in bins, under which a corner counts as on a bin edge: decoded boxes encode to the same
+# bins again despite float rounding.
+_EDGE_SLACK = 1e-3
+
+
 @_jit_over_bounds
 def quantize_boxes(boxes: ArrayLike, bounds: BoxBounds) -> tuple[jax.Array, jax.Array]:
-    """boxes: [..., 6] (min xyz, max xyz) -> bins [..., 6] int32, out_of_bounds [..., 6] bool."""
-    return quantize(boxes, bounds.lo * 2, bounds.hi * 2)
+    """boxes: [..., 6] (min xyz, max xyz) -> bins [..., 6] int32, out_of_bounds [..., 6] bool.
+
+    The bins enclose the (clipped) box: the min corner rounds down, the max corner up, and
+    each axis spans at least one bin, so a box thinner than a bin (a small LED seen as a few
+    points, a face seen edge-on) keeps a volume for IoU. Clipping is reported as `quantize` does.
+    """
+    x, out_of_bounds = _scaled(boxes, bounds.lo * 2, bounds.hi * 2, NUM_BINS)
+    low = jnp.floor(x[..., :3] + _EDGE_SLACK).astype(jnp.int32)
+    high = jnp.ceil(x[..., 3:] - _EDGE_SLACK).astype(jnp.int32)
+    flat = high <= low
+    high = jnp.where(flat, jnp.minimum(low + 1, NUM_BINS - 1), high)
+    low = jnp.where(flat, high - 1, low)
+    return jnp.concatenate([low, high], axis=-1), out_of_bounds
 
 
 @_jit_over_bounds
