@@ -24,7 +24,10 @@ initial, imagined and true goal cloud seen from above). Metrics:
 - goal image PSNR / SSIM / depth RMSE (view 0) and goal cloud Chamfer-L1 (metres and the paper's
   unit sphere), each next to the copy-the-initial-state baseline (`train.diffusion_eval`);
 - key-action token accuracy against the reference with the imagined goal, without a goal, and
-  with the true final frame as the goal (the oracle the data trained the goal prompt with).
+  with the true final frame as the goal (the oracle the data trained the goal prompt with);
+- with weights files supplied (`--features.inception`, `--features.clip`, `--features.pointnet`;
+  nothing is downloaded): goal image FID and CLIP similarity and goal cloud P-FID over all scored
+  episodes, again beside the copy baseline. Without them results.json says why each is missing.
 """
 
 import dataclasses
@@ -43,7 +46,11 @@ from vla3d_jax import geometry
 from vla3d_jax import tokens as tk
 from vla3d_jax.data import shards
 from vla3d_jax.data.templates import goal_instruction
+from vla3d_jax.eval import features
 from vla3d_jax.eval.actions import action_token_counts
+from vla3d_jax.eval.features.clip import CLIPConfig
+from vla3d_jax.eval.features.inception import InceptionConfig
+from vla3d_jax.eval.features.pointnet2 import PointNet2Config
 from vla3d_jax.infer import SCENE_FIELDS, WorldModel, WorldModelConfig, split_instruction
 from vla3d_jax.models.diffusion import goal_clouds
 from vla3d_jax.runtime import (
@@ -55,6 +62,27 @@ from vla3d_jax.runtime import (
     write_json,
 )
 from vla3d_jax.train import diffusion_eval
+
+
+@dataclasses.dataclass(frozen=True)
+class FeatureWeights:
+    """Weights of the feature networks, safetensors files the user supplies (nothing is
+    downloaded). With a file given, its metric is computed over every scored episode, for the
+    imagined goal and for the copied initial state; without one, results.json says why it is
+    missing. The network configs default to the real networks."""
+
+    inception: str = ""  # Inception-v3, pytorch-fid / torchvision names: goal image FID
+    clip: str = ""  # CLIP, OpenAI or Hugging Face names: goal image CLIP similarity
+    pointnet: str = ""  # PointNet++ (pointnet2_cls_ssg names): goal cloud P-FID
+    inception_cfg: InceptionConfig = InceptionConfig()
+    clip_cfg: CLIPConfig = CLIPConfig()
+    pointnet_cfg: PointNet2Config = PointNet2Config()
+
+    def __post_init__(self):  # checked before the loop runs, not after it
+        for field in ("inception", "clip", "pointnet"):
+            path = getattr(self, field)
+            if path and not Path(path).is_file():
+                raise ValueError(f"--features.{field}={path!r}: no such weights file")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,6 +98,7 @@ class WorldModelRun:
     seed: int = 0  # sampling seed of the diffusion models
     strip_rows: int = 8  # episodes drawn in goals.png
     loop: WorldModelConfig = WorldModelConfig()
+    features: FeatureWeights = FeatureWeights()  # FID, CLIP similarity, P-FID (weights given)
     debug: bool = False  # run the debug pipeline first (see the module docstring)
     debug_root: str = "runs/debug"  # where the debug pipeline's runs live
     debug_data: str = "data/debug"  # its dataset (generated with `generate_debug` if missing)
@@ -192,6 +221,51 @@ def _iou_summary(ious: list[float]) -> dict[str, float]:
     }
 
 
+def _fixed_points(cloud: np.ndarray, mask: np.ndarray) -> np.ndarray | None:
+    """A cloud's valid xyz points, repeated in order up to its full size (the feature network
+    takes clouds of one size, without a mask); None when it has no valid point."""
+    idx = np.flatnonzero(mask)
+    if idx.size == 0:
+        return None
+    return cloud[idx[np.arange(len(mask)) % idx.size], :3]
+
+
+def _collect_goals(goals: dict, images: dict, clouds: dict, imagined_rgb, n: int) -> None:
+    """Append the first `n` rows of a batch's goal images (in [0, 1]) and clouds."""
+    goals["imagined_rgb"].append(np.asarray(imagined_rgb[:n], np.float32))
+    for key in ("start_rgb", "goal_rgb"):
+        goals[key].append(np.asarray(images[key][:n], np.float32) / 255.0)
+    for key, cloud, mask in (("imagined_cloud", "cloud", "point_mask"),
+                             ("start_cloud", "start_cloud", "point_mask"),
+                             ("goal_cloud", "goal_cloud", "goal_mask")):  # fmt: skip
+        pairs = zip(np.asarray(clouds[cloud][:n]), np.asarray(clouds[mask][:n]), strict=True)
+        goals[key] += [r[None] for r in (_fixed_points(c, m) for c, m in pairs) if r is not None]
+
+
+def _feature_metrics(w: FeatureWeights, goals: dict) -> dict[str, dict[str, Any]]:
+    """FID and CLIP similarity of the imagined and of the copied initial goal image against the
+    true one, and the clouds' P-FID: computed where `w` names the network's weights, else the
+    reason it was not."""
+    got = {k: np.concatenate(v) for k, v in goals.items() if v}
+    jobs = (
+        ("FID", features.fid, w.inception, w.inception_cfg, "rgb"),
+        ("CLIP similarity", features.clip_similarity, w.clip, w.clip_cfg, "rgb"),
+        ("P-FID", features.p_fid, w.pointnet, w.pointnet_cfg, "cloud"),
+    )
+    out = {}
+    for name, fn, path, net, kind in jobs:
+        sides = [got.get(f"{side}_{kind}") for side in ("imagined", "start", "goal")]
+        if not path:
+            out[name] = dataclasses.asdict(fn(sides[0], sides[2], None, net))  # says why not
+        elif any(x is None for x in sides):
+            out[name] = {"name": name, "value": None, "reason": f"no scored episode has a {kind}"}
+        else:
+            imagined, copy = (fn(x, sides[2], path, net) for x in sides[:2])
+            out[name] = {"name": name, "value": imagined.value, "copy": copy.value,
+                         "num_samples": list(imagined.num_samples), "weights": path}  # fmt: skip
+    return out
+
+
 def evaluate(
     wm: WorldModel, cfg: WorldModelRun, episodes: list[dict], stop: Callable[[], bool] | None = None
 ) -> dict[str, Any]:
@@ -201,6 +275,7 @@ def evaluate(
     vocab, pad = wm.vcfg.token_ids(), wm.tokenizer.pad_id
     action_ids = np.concatenate([vocab.aloc, vocab.arot, vocab.gripper]).astype(np.int32)
     loc_ious, span_ious = [], []
+    goals: dict[str, list[np.ndarray]] = defaultdict(list)  # for the feature-network metrics
     sums: dict[str, float] = defaultdict(float)
     counts: dict[str, int] = defaultdict(int)
     texts, panels, done = [], [], 0
@@ -235,6 +310,7 @@ def evaluate(
         metrics = diffusion_eval.image_metrics_vs_copy(out["rgb"], out["depth"], images, valid)
         clouds = out | _true_goal_cloud(wm, scene, goal, cfg.seed)
         metrics |= diffusion_eval.point_metrics_vs_copy(clouds, valid)
+        _collect_goals(goals, images, clouds, out["rgb"], n)
         for k, v in metrics.items():
             if np.isfinite(float(v)):
                 sums[k] += float(v) * n
@@ -268,6 +344,7 @@ def evaluate(
             "pcd": float(np.mean([t["pcd_span_ok"] for t in texts])),
         },
         "goal": result,
+        "feature_metrics": _feature_metrics(cfg.features, goals),
         "action_token_accuracy": actions,
         "texts": texts,
         "_panels": panels,
@@ -325,6 +402,11 @@ def table(r: dict[str, Any]) -> str:
                        ("depth_rmse", "depth RMSE m"), ("chamfer_l1", "cloud Chamfer-L1 (unit)"),
                        ("chamfer_l1_m", "cloud Chamfer-L1 m")):  # fmt: skip
         lines.append(f"| {label} | {fmt(g, key)} | {fmt(g, key + '_copy')} |")
+    for name, m in r.get("feature_metrics", {}).items():
+        if m.get("value") is None:
+            lines.append(f"| {name} | n/a: {m['reason']} | |")
+        else:
+            lines.append(f"| {name} | {m['value']:.4g} | {m['copy']:.4g} |")
     lines += [
         "",
         "| key actions | token accuracy % |",

@@ -10,7 +10,7 @@ from flax import nnx
 from vla3d_jax.eval import features
 from vla3d_jax.eval.features import clip, inception, pointnet2
 from vla3d_jax.eval.frechet import FeatureStats, frechet_distance, frechet_distance_from_stats
-from vla3d_jax.testing import assert_lowers
+from vla3d_jax.testing import assert_lowers, tiny_feature_configs
 
 
 def random_spd(rng, d):
@@ -122,23 +122,8 @@ def test_reports_without_weights_carry_no_number():
 
 # --------------------------------------------------------------------------------- tiny networks
 
-TINY_INCEPTION = inception.InceptionConfig(width_scale=1 / 16, image_size=75)
-TINY_CLIP = clip.CLIPConfig(
-    image_size=32,
-    patch_size=8,
-    vision_width=32,
-    vision_layers=2,
-    vision_heads=2,
-    embed_dim=16,
-    context_length=12,
-    vocab_size=50,
-    text_width=24,
-    text_layers=2,
-    text_heads=2,
-)
-TINY_POINTNET = pointnet2.PointNet2Config(
-    width_mult=1 / 8, npoints=(32, 8), nsamples=(8, 8), num_classes=5
-)
+TINY = tiny_feature_configs()
+TINY_INCEPTION, TINY_CLIP, TINY_POINTNET = TINY["inception"], TINY["clip"], TINY["pointnet"]
 
 
 def write(tmp_path, name, tensors):

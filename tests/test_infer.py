@@ -17,7 +17,7 @@ from vla3d_jax.data.sim import SIM_WORKSPACE
 from vla3d_jax.eval.rollout import PolicyInput
 from vla3d_jax.export.world_model import input_specs, load_exported_world_model
 from vla3d_jax.infer import WorldModel, WorldModelConfig, ground, split_instruction
-from vla3d_jax.testing import assert_lowers
+from vla3d_jax.testing import assert_lowers, tiny_feature_configs, write_tiny_feature_weights
 
 # The first test here may build the session's debug pipeline: every stage compiled on CPU.
 pytestmark = pytest.mark.timeout(2400)
@@ -93,6 +93,9 @@ def test_experiment_writes_results(world_model_runs, world, tmp_path):
     for name in ("imagined_goal", "no_goal", "true_goal"):
         assert 0.0 <= saved["action_token_accuracy"][name] <= 100.0
     assert saved["localization"]["n"] >= 1 and 0.0 <= saved["localization"]["IoU"] <= 100.0
+    for name in ("FID", "CLIP similarity", "P-FID"):  # no weights given: no number, a reason
+        m = saved["feature_metrics"][name]
+        assert m["value"] is None and "no weights supplied" in m["reason"], m
     assert "| goal metric | imagined | copy initial |" in wm_exp.table(result)
 
 
@@ -120,6 +123,30 @@ def test_boxes_are_scored_in_the_runs_workspace(world_model_runs, world, episode
     assert result["localization"]["n"] == result["goal_span_boxes"]["n"] == len(episodes)
     assert result["localization"]["IoU"] == pytest.approx(100.0)
     assert result["goal_span_boxes"]["IoU"] == pytest.approx(100.0)
+
+
+def test_feature_metrics_with_supplied_weights(world_model_runs, world, episodes, tmp_path):
+    """With weights files given, FID, CLIP similarity and P-FID are computed over the scored
+    episodes, for the imagined goal and the copied initial state; the flags parse."""
+    paths = write_tiny_feature_weights(tmp_path)
+    args = ["--checkpoint", str(world_model_runs / "align"), "--batch-size", "2", *LOOP_ARGS,
+            "--features.inception", str(paths["inception"]), "--features.clip",
+            str(paths["clip"]), "--features.pointnet", str(paths["pointnet"])]  # fmt: skip
+    cfg = tyro.cli(wm_exp.WorldModelRun, args=args)
+    tiny = tiny_feature_configs()
+    cfg = dataclasses.replace(cfg, features=dataclasses.replace(
+        cfg.features, inception_cfg=tiny["inception"], clip_cfg=tiny["clip"],
+        pointnet_cfg=tiny["pointnet"],
+    ))  # fmt: skip
+    result = wm_exp.evaluate(world, cfg, episodes)
+    for name in ("FID", "CLIP similarity", "P-FID"):
+        m = result["feature_metrics"][name]
+        assert np.isfinite(m["value"]) and np.isfinite(m["copy"]), m
+        assert m["num_samples"] == [len(episodes), len(episodes)], m
+    assert -1.0 <= result["feature_metrics"]["CLIP similarity"]["value"] <= 1.0
+    assert "| FID |" in wm_exp.table(result)
+    with pytest.raises(ValueError, match=r"--features.clip=.*no such weights file"):
+        wm_exp.FeatureWeights(clip=str(tmp_path / "missing.safetensors"))
 
 
 def test_experiment_interrupted_writes_the_batches_done(world_model_runs, world, tmp_path,

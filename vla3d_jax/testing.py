@@ -45,3 +45,48 @@ def assert_lowers(
                 )
         texts[platform] = text
     return texts
+
+
+def tiny_feature_configs() -> dict[str, Any]:
+    """Configs of tiny random Inception-v3, CLIP and PointNet++ networks, for tests of the
+    feature-network metrics (FID, CLIP similarity, P-FID) without real weights."""
+    from vla3d_jax.eval.features import clip, inception, pointnet2
+
+    return {
+        "inception": inception.InceptionConfig(width_scale=1 / 16, image_size=75),
+        "clip": clip.CLIPConfig(
+            image_size=32,
+            patch_size=8,
+            vision_width=32,
+            vision_layers=2,
+            vision_heads=2,
+            embed_dim=16,
+            context_length=12,
+            vocab_size=50,
+            text_width=24,
+            text_layers=2,
+            text_heads=2,
+        ),  # fmt: skip
+        "pointnet": pointnet2.PointNet2Config(
+            width_mult=1 / 8, npoints=(32, 8), nsamples=(8, 8), num_classes=5
+        ),
+    }
+
+
+def write_tiny_feature_weights(directory: Any) -> dict[str, Any]:
+    """Safetensors files (in the torch naming each loader reads) of the `tiny_feature_configs`
+    networks, seeded 0, written into `directory`: {"inception" | "clip" | "pointnet": path}."""
+    from pathlib import Path
+
+    from flax import nnx
+
+    from vla3d_jax.eval import features
+    from vla3d_jax.eval.features import clip, inception, pointnet2
+
+    layouts = {"inception": inception.layout, "clip": clip.layout, "pointnet": pointnet2.layout}
+    paths = {}
+    for name, cfg in tiny_feature_configs().items():
+        model = cfg.create(nnx.Rngs(0))
+        paths[name] = Path(directory) / f"{name}.safetensors"
+        features.save_safetensors(features.export_layout(model, layouts[name](model)), paths[name])
+    return paths
