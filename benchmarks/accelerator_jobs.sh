@@ -10,8 +10,10 @@
 # the loader workers (17 steps/s with 8), the 1000-chain evaluation with the small model, the
 # rewritten flat caster (76k frames/s), bench rollout (20.6k env-steps/s), the RLBench-like
 # suite with the small model (212 s), both caster layouts (render only), batch-1 latency with
-# command buffers, bench train at batch 128, the 2D-only run on 2,048 episodes with its head
-# (14,688 steps, on the old sim workspace, so it runs again below). The dataset is not kept
+# command buffers, bench train at batch 128 and 256 (without the head), the 2D-only run on
+# 2,048 episodes with its head (14,688 steps, on the old sim workspace and box bins, so it runs
+# again below), the flat caster's leading layout alone (render 150.8k frames/s, control with
+# render 44.4k steps/s; now its only layout), bench infer with bfloat16 weights. The dataset is not kept
 # between sessions: the pretraining jobs need generate_calvin in the same session (about 6
 # minutes on one H200).
 set -uo pipefail
