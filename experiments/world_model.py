@@ -258,7 +258,8 @@ def _feature_metrics(w: FeatureWeights, goals: dict) -> dict[str, dict[str, Any]
         if not path:
             out[name] = dataclasses.asdict(fn(sides[0], sides[2], None, net))  # says why not
         elif any(x is None for x in sides):
-            out[name] = {"name": name, "value": None, "reason": f"no scored episode has a {kind}"}
+            missing = features.FeatureMetric(name, None, f"no scored episode has a {kind}")
+            out[name] = dataclasses.asdict(missing)
         else:
             imagined, copy = (fn(x, sides[2], path, net) for x in sides[:2])
             out[name] = {"name": name, "value": imagined.value, "copy": copy.value,

@@ -149,6 +149,15 @@ def test_feature_metrics_with_supplied_weights(world_model_runs, world, episodes
         wm_exp.FeatureWeights(clip=str(tmp_path / "missing.safetensors"))
 
 
+def test_feature_metrics_without_samples_give_the_reason(tmp_path):
+    """Weights given but nothing to score (no episode with a goal image or cloud): no number."""
+    path = tmp_path / "w.safetensors"
+    path.write_bytes(b"")
+    weights = wm_exp.FeatureWeights(inception=str(path), clip=str(path), pointnet=str(path))
+    for name, m in wm_exp._feature_metrics(weights, {}).items():
+        assert m["name"] == name and m["value"] is None and m["reason"].startswith("no scored")
+
+
 def test_experiment_interrupted_writes_the_batches_done(world_model_runs, world, tmp_path,
                                                         monkeypatch):  # fmt: skip
     """Ctrl-C in the first of two batches: that batch finishes, its episodes are written with

@@ -66,7 +66,7 @@ def tiny_feature_configs() -> dict[str, Any]:
             text_width=24,
             text_layers=2,
             text_heads=2,
-        ),  # fmt: skip
+        ),
         "pointnet": pointnet2.PointNet2Config(
             width_mult=1 / 8, npoints=(32, 8), nsamples=(8, 8), num_classes=5
         ),
