@@ -209,6 +209,29 @@ def test_actions_with_a_fixed_number_of_units_and_a_tight_budget():
         assert tokens.ids_to_actions(row, VOCAB).unwrap().shape == (2, 7)
 
 
+@pytest.mark.parametrize("num_beams", [1, 3])
+def test_results_do_not_depend_on_how_often_the_stop_rule_is_checked(num_beams):
+    # Chunks of 3 and 8 overrun max_len=20 (those steps must change nothing); 64 is one chunk;
+    # eos_bias 8 stops the free rows at once, so the loop also ends early on `done`.
+    for eos_bias in (0.0, 8.0):
+        graphdef, params, enc, mask, constraint = constrained(eos_bias=eos_bias)
+        modes = jnp.array([decoding.BOX, decoding.ACTIONS, decoding.FREE] * 2 + [decoding.FREE] * 2)
+        fn = decoding.greedy if num_beams == 1 else decoding.beam_search
+        kw = {} if num_beams == 1 else {"num_beams": num_beams}
+        outs = [
+            jax.jit(
+                functools.partial(fn, max_len=C_LEN, check_every=every, **kw), static_argnums=0
+            )(graphdef, params, enc, mask, constraint=constraint, modes=modes)
+            for every in (1, 3, 8, 64)
+        ]
+        for out in outs[1:]:
+            np.testing.assert_array_equal(out.ids, outs[0].ids)
+            np.testing.assert_array_equal(out.lengths, outs[0].lengths)
+            np.testing.assert_allclose(out.scores, outs[0].scores, rtol=1e-6)
+    with pytest.raises(ValueError, match="check_every must be a positive int"):
+        fn(graphdef, params, enc, mask, max_len=C_LEN, check_every=0, **kw)
+
+
 def test_box_constraint_orders_min_and_max():
     # Push the model towards low bins at every step: max tokens must still be >= min tokens.
     graphdef, params, enc, mask, constraint = constrained()

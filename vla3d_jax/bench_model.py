@@ -143,7 +143,9 @@ class InferBench(ModelBench):
     large-batch throughput, constrained to `action_units` whole action units."""
 
     action_units: int = 8  # action units the answer must hold (one key-action sequence)
-    max_len: int = 72  # decoding budget, at least action_units * 8 tokens
+    # Decoding budget, at least action_units * 8 tokens; None: exactly that, as the policies
+    # decode (`infer`, `export.policy`).
+    max_len: int | None = None
     runs: int = 20  # timed calls per measurement
     throughput_batch: int = 256  # samples per call for the throughput row
     num_beams: int = 3  # beams of the beam-search latency row (1: skip it)
@@ -160,7 +162,7 @@ class InferBench(ModelBench):
                 f"InferBench.param_dtype must name a float dtype, got {self.param_dtype!r}"
             )
         need = self.action_units * ACTION_UNIT_TOKENS
-        if self.max_len < need:
+        if self.max_len is not None and self.max_len < need:
             raise ValueError(
                 f"InferBench.max_len={self.max_len} cannot hold {self.action_units} action units "
                 f"({need} tokens with separators and EOS)"
@@ -453,7 +455,8 @@ def bench_infer(cfg: InferBench) -> dict[str, Any]:
     params = jax.tree.map(
         lambda x: x.astype(cfg.param_dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, params
     )
-    units = dict(action_units=cfg.action_units, max_len=cfg.max_len)
+    max_len = cfg.max_len or cfg.action_units * ACTION_UNIT_TOKENS
+    units = dict(action_units=cfg.action_units, max_len=max_len)
     encode, greedy = make_action_fns(graphdef, vcfg, **units)
     rng = jax.random.key(cfg.seed)
     compile_s, compiled = {}, {}
@@ -490,6 +493,7 @@ def bench_infer(cfg: InferBench) -> dict[str, Any]:
         "params": t5_lib.num_params(params),
         "encoder_tokens": cfg.prompt_len + vcfg.num_encoder_tokens,
         "generated_tokens": length,
+        "max_len": max_len,
         "compile_s": compile_s,
         "latency_b1": latency,
         "decode_ms_per_token": latency["decode"]["mean_s"] * 1e3 / length,
@@ -509,7 +513,7 @@ def bench_infer(cfg: InferBench) -> dict[str, Any]:
         ),
         ("hardware", result["hardware"]["device"]),
         ("encoder input", f"prompt {cfg.prompt_len} + scene {vcfg.num_encoder_tokens} tokens"),
-        ("answer", f"{cfg.action_units} action units = {length} tokens (max_len {cfg.max_len})"),
+        ("answer", f"{cfg.action_units} action units = {length} tokens (max_len {max_len})"),
     ]
     names = {
         "generate": "greedy b=1 (encode+decode)",

@@ -28,6 +28,8 @@ MODE_NAMES = ("free", "box", "actions")
 OTHER, LOC, ALOC, AROT, GRIPPER, ACT_SEP, EOS = range(7)
 _NUM_CLASSES = 7
 _FREE_STATE, _DONE_STATE = 0, 1
+# Decode steps between two tests of the stop rule (see `_decode_loop`).
+CHECK_EVERY = 8
 
 
 @struct.dataclass
@@ -221,6 +223,37 @@ def _lengths(ids: jax.Array, eos_id: int) -> jax.Array:
     return jnp.where(is_eos.any(-1), jnp.argmax(is_eos, -1) + 1, ids.shape[-1]).astype(jnp.int32)
 
 
+def _decode_loop(body, carry, *, max_len: int, check_every: int, done, cache_at: int):
+    """Run `body` (one decode step, carry[0] the position t) until `done(carry)` is all True or
+    `max_len` steps have run, testing the stop rule only every `check_every` steps.
+
+    A `lax.while_loop` on a GPU copies its predicate to the host and waits for it on every
+    iteration, which leaves the GPU idle while the next step's kernels are launched; a loop of
+    known trip count runs without that. So the while loop here runs chunks of `check_every`
+    steps, each a `fori_loop` of fixed length (a whole fixed-length answer can be one chunk).
+    Steps past `max_len` leave the carry as it was, except the KV cache (`carry[cache_at]`),
+    whose writes there are clamped to its last position and never read again.
+    """
+    if not isinstance(check_every, int) or check_every < 1:
+        raise ValueError(f"check_every must be a positive int, got {check_every!r}")
+
+    def step(_, carry):
+        new = body(carry)
+        live = carry[0] < max_len
+        return tuple(
+            n if i in (0, cache_at) else jax.tree.map(lambda a, b: jnp.where(live, a, b), n, o)
+            for i, (n, o) in enumerate(zip(new, carry, strict=True))
+        )
+
+    def chunk(carry):
+        return jax.lax.fori_loop(0, min(check_every, max_len), step, carry)
+
+    def cond(carry):
+        return (carry[0] < max_len) & ~jnp.all(done(carry))
+
+    return jax.lax.while_loop(cond, chunk, carry)
+
+
 def greedy(
     graphdef: nnx.GraphDef,
     params: nnx.State | dict,
@@ -230,10 +263,12 @@ def greedy(
     max_len: int,
     constraint: Constraint | None = None,
     modes: jax.Array | None = None,
+    check_every: int = CHECK_EVERY,
 ) -> Generated:
     """Greedy decoding. enc_out: [B, L, D], enc_mask: [B, L] bool; modes: [B] with a constraint.
 
-    Stops when every sequence has emitted EOS or after `max_len` tokens.
+    Stops when every sequence has emitted EOS (checked every `check_every` tokens) or after
+    `max_len` tokens.
     """
     model = nnx.merge(graphdef, params)
     cfg, batch = model.cfg, enc_out.shape[0]
@@ -244,10 +279,6 @@ def greedy(
     start = jnp.full(batch, cfg.decoder_start_id, jnp.int32)
     zeros = jnp.zeros(batch, jnp.float32)
     carry = (jnp.int32(0), start, ids, cache, state, jnp.zeros(batch, bool), zeros)
-
-    def cond(carry):
-        t, *_, done, _ = carry
-        return (t < max_len) & ~jnp.all(done)
 
     def body(carry):
         t, tok, ids, cache, state, done, score = carry
@@ -263,7 +294,10 @@ def greedy(
             state = constraint.next_state[state, constraint.token_class[tok]]
         return t + 1, tok, ids, cache, state, done | (tok == cfg.eos_id), score
 
-    _, _, ids, _, _, _, score = jax.lax.while_loop(cond, body, carry)
+    carry = _decode_loop(
+        body, carry, max_len=max_len, check_every=check_every, done=lambda c: c[5], cache_at=3
+    )
+    _, _, ids, _, _, _, score = carry
     return Generated(ids, _lengths(ids, cfg.eos_id), score)
 
 
@@ -278,6 +312,7 @@ def beam_search(
     length_penalty: float = 1.0,
     constraint: Constraint | None = None,
     modes: jax.Array | None = None,
+    check_every: int = CHECK_EVERY,
 ) -> Generated:
     """Beam search as in Hugging Face `generate(num_beams=K)`; returns the best hypothesis.
 
@@ -285,7 +320,8 @@ def beam_search(
     score `sum_logprobs / length ** length_penalty` (length counts the EOS), the best K non-EOS
     ones keep running. A sequence stops once it has K finished hypotheses and its best candidate
     cannot beat the worst of them (HF's `early_stopping=False` rule); at `max_len` the running
-    beams join the finished ones. enc_out: [B, L, D], enc_mask: [B, L]; modes: [B].
+    beams join the finished ones (the stop rule is checked every `check_every` tokens).
+    enc_out: [B, L, D], enc_mask: [B, L]; modes: [B].
     """
     if not isinstance(num_beams, int) or num_beams < 1:
         raise ValueError(f"num_beams must be a positive int, got {num_beams!r}")
@@ -307,9 +343,6 @@ def beam_search(
 
     def norm(scores, length):
         return scores / length.astype(jnp.float32) ** length_penalty
-
-    def cond(carry):
-        return (carry[0] < max_len) & ~jnp.all(carry[-1])
 
     def body(carry):
         t, seqs, run, state, cache, fin_seqs, fin_scores, done = carry
@@ -346,7 +379,11 @@ def beam_search(
         done = done | (full & (norm(top[:, 0], t + 1) <= fin_scores[:, -1]))
         return t + 1, seqs, run, state, cache, fin_seqs, fin_scores, done
 
-    t, seqs, run, _, _, fin_seqs, fin_scores, done = jax.lax.while_loop(cond, body, carry)
+    carry = _decode_loop(
+        body, carry, max_len=max_len, check_every=check_every, done=lambda c: c[-1], cache_at=4
+    )
+    t, seqs, run, _, _, fin_seqs, fin_scores, done = carry
+    t = jnp.minimum(t, max_len)  # the loop counts whole chunks
     # Sequences still open at max_len: their running beams compete with the finished ones.
     open_scores = jnp.where(done[:, None], -jnp.inf, norm(run, t))
     scores = jnp.concatenate([fin_scores, open_scores], axis=1)
