@@ -30,7 +30,7 @@ WANT=" $* "
 # its limit resumes with the shards it finished.
 job generate_calvin 620 python -m experiments.generate_data --config generate_calvin \
   --out data/calvin --episodes 2048 --episodes-per-shard 256 --resume
-# The 3D run and the 2D-only one like for like: the same data, 9,000 steps each on the same
+# The 3D run and the 2D-only one like for like: the same data, 8,000 steps each on the same
 # schedule, side by side on the GPU (two processes on one GPU run more steps per second in all
 # than one alone: on one H200 two such runs made 22 steps/s each, one alone 33.6). The configs
 # hold the voxel sampler, the reconstruction head and the task-caption repeats. The loop stops
@@ -38,9 +38,9 @@ job generate_calvin 620 python -m experiments.generate_data --config generate_ca
 # run cut by its job limit saves the step it was on.
 export XLA_PYTHON_CLIENT_PREALLOCATE=false  # the two runs share the GPU
 for c in pretrain_small pretrain_small_2d; do
-  job "$c" 660 python -m experiments.pretrain --config "$c" --workdir "runs/$c" --overwrite \
-    --loader.workers 6 --loop.max-minutes 9.5 --optimizer.total-steps 9000 \
-    --loop.num-steps 9000 --loop.eval-every 3000 --loop.checkpoint-every 3000 --loop.keep 3 &
+  job "$c" 630 python -m experiments.pretrain --config "$c" --workdir "runs/$c" --overwrite \
+    --loader.workers 6 --loop.max-minutes 8.5 --optimizer.total-steps 8000 \
+    --loop.num-steps 8000 --loop.eval-every 2000 --loop.checkpoint-every 2000 --loop.keep 4 &
 done
 wait
 # 2,048 held-out samples (about 300 boxes; one box of the 512-sample tables' 77 was 1.3 points
