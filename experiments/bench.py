@@ -65,6 +65,9 @@ class EnvBench:
     gl: bool = True  # also time mujoco.Renderer (headless through EGL where it is installed)
     gl_frames: int = 40  # frames rendered by mujoco.Renderer per view
     json: str | None = None  # write the results here
+    # Write a profiler trace of the whole run here (compiles included; open it in TensorBoard
+    # or Perfetto: `perfetto_trace.json.gz` under DIR/plugins/profile/).
+    trace: str | None = None
 
 
 _hardware = hardware
@@ -255,6 +258,9 @@ class DataBench:
     loader_batches: int = 20  # batches timed through the Grain loader
     loader: LoaderConfig = LoaderConfig(batch_size=16)  # the timed loader (--loader.workers ...)
     json: str | None = None  # write the results here
+    # Write a profiler trace of the whole run here (compiles included; open it in TensorBoard
+    # or Perfetto: `perfetto_trace.json.gz` under DIR/plugins/profile/).
+    trace: str | None = None
 
 
 def _time_generation(cfg: DataBench, out: str) -> dict[str, Any]:
@@ -359,7 +365,12 @@ def main() -> None:
     enable_compilation_cache()
     cfg = tyro.extras.subcommand_cli_from_dict({k: kind for k, (kind, _) in _BENCHMARKS.items()})
     run = next(fn for kind, fn in _BENCHMARKS.values() if type(cfg) is kind)
-    results = run(cfg)
+    if cfg.trace:
+        with jax.profiler.trace(cfg.trace, create_perfetto_trace=True):
+            results = run(cfg)
+        print(f"wrote a profiler trace under {cfg.trace}")
+    else:
+        results = run(cfg)
     if cfg.json:
         os.makedirs(os.path.dirname(os.path.abspath(cfg.json)), exist_ok=True)
         write_json(cfg.json, results)

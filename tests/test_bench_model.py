@@ -72,6 +72,21 @@ def test_bench_infer_smoke(capsys):
     assert "samples/s" in capsys.readouterr().out
 
 
+def test_bench_trace_writes_a_perfetto_trace(tmp_path, monkeypatch):
+    from experiments import bench
+
+    out = tmp_path / "infer.json"
+    monkeypatch.setattr(
+        sys, "argv",
+        ["bench", "infer", "--preset", "debug", "--prompt-len", "8", "--warmup", "0",
+         "--action-units", "1", "--runs", "1", "--throughput-batch", "1", "--num-beams", "1",
+         "--json", str(out), "--trace", str(tmp_path / "trace")],
+    )  # fmt: skip
+    bench.main()
+    assert json.loads(out.read_text())["generated_tokens"] == bm.ACTION_UNIT_TOKENS
+    assert list((tmp_path / "trace").glob("plugins/profile/*/perfetto_trace.json.gz"))
+
+
 def test_action_fns_decode_whole_units_and_lower_for_tpu():
     cfg = bm.VLAConfig.debug()
     graphdef, params = nnx.split(cfg.create(nnx.Rngs(0)))
