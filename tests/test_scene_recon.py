@@ -12,7 +12,7 @@ from flax import nnx
 
 from vla3d_jax.models import vla
 from vla3d_jax.models.encoder3d import Encoder3DConfig, SceneTokens
-from vla3d_jax.models.scene_recon import SceneReconConfig, cell_coordinates, targets
+from vla3d_jax.models.scene_recon import SceneRecon, SceneReconConfig, cell_coordinates, targets
 
 RECON = SceneReconConfig(weight=0.5, bins=4, width=16, num_heads=2)
 B, LP, LA = 2, 12, 10
@@ -96,6 +96,19 @@ def test_recon_gradient_reaches_the_encoder_and_qformer():
         norm = sum(float(jnp.sum(g**2)) for g in jax.tree.leaves(grads[part]))
         assert norm > 0, part
     assert all(float(jnp.sum(g**2)) == 0 for g in jax.tree.leaves(grads["t5"]))
+
+
+def test_head_computes_in_the_model_dtype():
+    # The same weights in float32 and in bfloat16 compute: float32 outputs either way, close.
+    enc = Encoder3DConfig(num_views=1, height=16, width=16, num_points=8, feature_dim=16)
+    full = SceneRecon(RECON, enc, 24, rngs=nnx.Rngs(0))
+    half = SceneRecon(RECON, enc, 24, rngs=nnx.Rngs(0), dtype="bfloat16")
+    scenes = jax.random.normal(jax.random.key(1), (3, 5, 24))
+    a, b = full(scenes), half(scenes)
+    assert a.dtype == b.dtype == jnp.float32 and a.shape == (3, RECON.bins**3, 4)
+    assert not np.array_equal(a, b)  # bfloat16 rounding shows
+    np.testing.assert_allclose(b, a, atol=0.1)
+    assert jax.tree.leaves(nnx.state(half, nnx.Param))[0].dtype == jnp.float32
 
 
 def test_empty_scene_slots_do_not_count():

@@ -107,25 +107,36 @@ def targets(
 
 
 class SceneRecon(nnx.Module):
-    """Scene embeddings [B, Q, D] -> per-cell (occupancy logit, RGB) [B, C, 4]."""
+    """Scene embeddings [B, Q, D] -> per-cell (occupancy logit, RGB) [B, C, 4].
 
-    def __init__(self, cfg: SceneReconConfig, encoder: Encoder3DConfig, embed_width: int, *, rngs):
-        self.cfg, self.encoder_cfg = cfg, encoder
-        w = cfg.width
-        self.cell_in = nnx.Linear(w, w, rngs=rngs)
-        self.key = nnx.Linear(embed_width, w, rngs=rngs)
-        self.value = nnx.Linear(embed_width, w, rngs=rngs)
-        self.attn_out = nnx.Linear(w, w, rngs=rngs)
-        self.norm = nnx.LayerNorm(w, rngs=rngs)
-        self.mlp_in = nnx.Linear(w, w, rngs=rngs)
-        self.mlp_out = nnx.Linear(w, 4, rngs=rngs)
+    Computes in `dtype` (the model's compute dtype; parameters stay float32): its [B, C, width]
+    activations are the largest of the model's (4096 cells per scene at the default size)."""
+
+    def __init__(
+        self,
+        cfg: SceneReconConfig,
+        encoder: Encoder3DConfig,
+        embed_width: int,
+        *,
+        rngs,
+        dtype: str = "float32",
+    ):
+        self.cfg, self.encoder_cfg, self.dtype = cfg, encoder, jnp.dtype(dtype)
+        w, kw = cfg.width, dict(dtype=self.dtype, rngs=rngs)
+        self.cell_in = nnx.Linear(w, w, **kw)
+        self.key = nnx.Linear(embed_width, w, **kw)
+        self.value = nnx.Linear(embed_width, w, **kw)
+        self.attn_out = nnx.Linear(w, w, **kw)
+        self.norm = nnx.LayerNorm(w, **kw)
+        self.mlp_in = nnx.Linear(w, w, **kw)
+        self.mlp_out = nnx.Linear(w, 4, **kw)
 
     def __call__(self, scenes: jax.Array) -> jax.Array:
         """scenes: [B, Q, D] -> [B, C, 4] float32 (occupancy logit, then RGB logits)."""
         cfg = self.cfg
         coords = cell_coordinates(cfg, self.encoder_cfg)
         cells = self.cell_in(position_encoding(jnp.asarray(coords), cfg.width))  # [C, w]
-        scenes = jnp.asarray(scenes, jnp.float32)
+        scenes = jnp.asarray(scenes, self.dtype)
 
         def heads(y: jax.Array) -> jax.Array:
             return y.reshape(y.shape[:-1] + (cfg.num_heads, -1))
@@ -134,7 +145,7 @@ class SceneRecon(nnx.Module):
         k, v = heads(self.key(scenes)), heads(self.value(scenes))
         context = jax.nn.dot_product_attention(q, k, v)  # [B, C, H, w / H]
         x = self.norm(cells + self.attn_out(context.reshape(context.shape[:2] + (-1,))))
-        return self.mlp_out(jax.nn.gelu(self.mlp_in(x)))
+        return self.mlp_out(jax.nn.gelu(self.mlp_in(x))).astype(jnp.float32)
 
     def loss(
         self, scenes: jax.Array, tokens: SceneTokens, scene_valid: jax.Array

@@ -45,7 +45,7 @@ class VLA(nnx.Module):
         self.qformer = QFormer(cfg.qformer, rngs=rngs)
         self.t5 = T5(cfg.t5, rngs=rngs)
         self.recon = (
-            SceneRecon(cfg.recon, cfg.encoder, cfg.qformer.out_width, rngs=rngs)
+            SceneRecon(cfg.recon, cfg.encoder, cfg.qformer.out_width, rngs=rngs, dtype=cfg.dtype)
             if cfg.recon.enabled
             else None
         )
