@@ -165,6 +165,25 @@ def test_kv_cached_steps_equal_the_teacher_forced_decode():
     np.testing.assert_allclose(hidden @ model.lm_head.kernel[...], full, atol=1e-4, rtol=1e-4)
 
 
+def test_one_hot_embedding_equals_the_gather_with_its_gradient():
+    model, b = model_and_batch()
+    graphdef, params = nnx.split(model)
+    one_hot_def, _ = nnx.split(dataclasses.replace(CFG, one_hot_embed=True).create(nnx.Rngs(0)))
+
+    def loss(params, gd):  # the token loss through both embedding lookups
+        m = nnx.merge(gd, params)
+        logits = m(b["input_ids"], b["input_mask"], b["decoder_ids"])
+        return t5.loss(logits, b["targets"], b["target_mask"])[0]
+
+    (a, ga), (h, gh) = (jax.value_and_grad(loss)(params, gd) for gd in (graphdef, one_hot_def))
+    np.testing.assert_allclose(h, a, rtol=1e-6)
+    np.testing.assert_allclose(gh["shared"]["embedding"], ga["shared"]["embedding"], atol=1e-6)
+    assert np.abs(np.asarray(ga["shared"]["embedding"])).max() > 0
+    np.testing.assert_array_equal(
+        nnx.merge(one_hot_def, params).embed(b["input_ids"]), model.embed(b["input_ids"])
+    )
+
+
 def test_loss_and_accuracy_over_masked_tokens():
     logits = jnp.log(jnp.array([[[0.7, 0.2, 0.1], [0.1, 0.1, 0.8], [0.3, 0.3, 0.4]]]))
     targets = jnp.array([[0, 1, 2]])

@@ -40,6 +40,12 @@ class T5Config:
     dropout_rate: float = 0.1  # on embeddings, residual branches, MLP hidden and final outputs
     dtype: str = "float32"  # compute dtype, e.g. "bfloat16"; norms, softmax and loss stay float32
     param_dtype: str = "float32"
+    # Embed token ids as one_hot(ids) @ table instead of a row gather. Same values; the gradient
+    # becomes a matrix product instead of a scatter-add, which on a GPU serialises on the rows
+    # many tokens share (answers repeat a few action tokens): with a 1200-id vocabulary the
+    # scatter took 10.9 ms of a 108 ms train step at batch 256 on one H200. It costs
+    # 2 * tokens * vocab_size * d_model FLOPs each way, so it suits small vocabularies.
+    one_hot_embed: bool = False
     pad_id: int = 0
     eos_id: int = 1
     decoder_start_id: int = 0  # T5 starts decoding from the pad id
@@ -285,7 +291,13 @@ class T5(nnx.Module):
 
     def embed(self, ids: jax.Array) -> jax.Array:
         """ids: [B, L] int -> [B, L, D] in the compute dtype (T5 does not scale embeddings)."""
-        return self.shared(ids)
+        if not self.cfg.one_hot_embed:
+            return self.shared(ids)
+        dtype = self.cfg.dtype
+        one_hot = jax.nn.one_hot(ids, self.cfg.vocab_size, dtype=dtype)
+        table = self.shared.embedding[...].astype(dtype)
+        # HIGHEST: a float32 product must not round the table (TF32 on some GPUs).
+        return jnp.matmul(one_hot, table, precision=jax.lax.Precision.HIGHEST)
 
     def encode(self, embeds: jax.Array, mask: jax.Array, *, rngs: nnx.Rngs | None = None):
         """embeds: [B, L, D], mask: [B, L] bool (True = real token) -> [B, L, D]."""

@@ -117,7 +117,11 @@ class VLAConfig:
             out_width=32,
         )  # fmt: skip
         return cls._preset(
-            encoder, qformer, T5Config.debug(vocab_size), first_special_id, overrides
+            encoder,
+            qformer,
+            dataclasses.replace(T5Config.debug(vocab_size), one_hot_embed=True),
+            first_special_id,
+            overrides,
         )
 
     @classmethod
@@ -144,7 +148,7 @@ class VLAConfig:
         )  # fmt: skip
         t5 = T5Config(
             vocab_size=vocab_size, d_model=512, d_kv=64, num_heads=8, d_ff=2048,
-            num_encoder_layers=6, num_decoder_layers=6,
+            num_encoder_layers=6, num_decoder_layers=6, one_hot_embed=True,
         )  # fmt: skip
         return cls._preset(encoder, qformer, t5, first_special_id, overrides)
 
