@@ -72,7 +72,7 @@ def test_bench_infer_smoke(capsys):
     assert "samples/s" in capsys.readouterr().out
 
 
-def test_bench_trace_writes_a_perfetto_trace(tmp_path, monkeypatch):
+def test_bench_trace_writes_a_perfetto_trace(tmp_path, monkeypatch, capsys):
     from experiments import bench
 
     out = tmp_path / "infer.json"
@@ -85,6 +85,17 @@ def test_bench_trace_writes_a_perfetto_trace(tmp_path, monkeypatch):
     bench.main()
     assert json.loads(out.read_text())["generated_tokens"] == bm.ACTION_UNIT_TOKENS
     assert list((tmp_path / "trace").glob("plugins/profile/*/perfetto_trace.json.gz"))
+    # ... which trace_summary reads back: on CPU the XLA programs run in host threads.
+    from experiments import trace_summary
+
+    summary = trace_summary.summarise(str(tmp_path / "trace"), calls=2, process="/host:CPU")
+    rows = [row for s in summary.values() for row in s["names"]]
+    assert any("decode" in name for name, _, _ in rows)
+    assert all(count > 0 and us >= 0 for _, count, us in rows)
+    with pytest.raises(ValueError, match="no events of a process matching '/device:'"):
+        trace_summary.summarise(str(tmp_path / "trace"))
+    trace_summary.main([str(tmp_path / "trace"), "--process", "/host:CPU", "--top", "3"])
+    assert "us/call" in capsys.readouterr().out
 
 
 def test_action_fns_decode_whole_units_and_lower_for_tpu():
