@@ -24,7 +24,8 @@ import tyro
 
 @dataclasses.dataclass(frozen=True)
 class TraceSummary:
-    path: tyro.conf.Positional[str]  # a trace file, or a folder `jax.profiler.trace` wrote (its newest trace is read)
+    # A trace file, or a folder `jax.profiler.trace` wrote (its newest trace is read).
+    path: tyro.conf.Positional[str]
     calls: int = 1  # divide counts and times by this (calls of the program in the trace)
     process: str = "/device:"  # keep processes whose name contains this
     top: int = 40  # event names printed per thread
