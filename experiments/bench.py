@@ -65,9 +65,7 @@ class EnvBench:
     gl: bool = True  # also time mujoco.Renderer (headless through EGL where it is installed)
     gl_frames: int = 40  # frames rendered by mujoco.Renderer per view
     json: str | None = None  # write the results here
-    # Write a profiler trace of the whole run here (compiles included; open it in TensorBoard
-    # or Perfetto: `perfetto_trace.json.gz` under DIR/plugins/profile/).
-    trace: str | None = None
+    trace: str | None = None  # write a profiler trace of the run here (experiments.trace_summary)
 
 
 _hardware = hardware
@@ -258,9 +256,7 @@ class DataBench:
     loader_batches: int = 20  # batches timed through the Grain loader
     loader: LoaderConfig = LoaderConfig(batch_size=16)  # the timed loader (--loader.workers ...)
     json: str | None = None  # write the results here
-    # Write a profiler trace of the whole run here (compiles included; open it in TensorBoard
-    # or Perfetto: `perfetto_trace.json.gz` under DIR/plugins/profile/).
-    trace: str | None = None
+    trace: str | None = None  # write a profiler trace of the run here (experiments.trace_summary)
 
 
 def _time_generation(cfg: DataBench, out: str) -> dict[str, Any]:

@@ -70,9 +70,7 @@ class DiffusionBench:
     prompt_len: int = 64  # prompt tokens
     seed: int = 0
     json: str | None = None  # write the results here
-    # Write a profiler trace of the whole run here (compiles included; open it in TensorBoard
-    # or Perfetto: `perfetto_trace.json.gz` under DIR/plugins/profile/).
-    trace: str | None = None
+    trace: str | None = None  # write a profiler trace of the run here (experiments.trace_summary)
 
     def __post_init__(self):
         if self.preset not in ("auto", "debug", "small"):

@@ -80,9 +80,7 @@ class ModelBench:
     warmup: int = 3  # untimed calls after the compile
     seed: int = 0
     json: str | None = None  # write the results here
-    # Write a profiler trace of the whole run here (compiles included; open it in TensorBoard
-    # or Perfetto: `perfetto_trace.json.gz` under DIR/plugins/profile/).
-    trace: str | None = None
+    trace: str | None = None  # write a profiler trace of the run here (experiments.trace_summary)
 
     def __post_init__(self):
         name = type(self).__name__

@@ -37,9 +37,7 @@ class RolloutBench:
     devices: int = 1  # devices the worlds are split over (0: every device); batches divide by it
     seed: int = 0
     json: str | None = None  # write the results here
-    # Write a profiler trace of the whole run here (compiles included; open it in TensorBoard
-    # or Perfetto: `perfetto_trace.json.gz` under DIR/plugins/profile/).
-    trace: str | None = None
+    trace: str | None = None  # write a profiler trace of the run here (experiments.trace_summary)
 
     def __post_init__(self):
         if self.policy not in POLICIES:
