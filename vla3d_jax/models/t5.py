@@ -209,6 +209,24 @@ class DecoderBlock(nnx.Module):
         x = x + self.dropout(self.cross_attn.out(q, *cross_kv, None, cross_mask), **drop)
         return x + self.dropout(self.mlp(self.mlp_norm(x), rngs=rngs), **drop)
 
+    def step(self, x, t, cache_kv, fused, self_bias, self_mask, cross_kv, cross_mask):
+        """`__call__` at one position for KV-cached decoding (no dropout), with the q, k and v
+        products as one and the MLP's two input products as one: `fused` = (qkv [D, 3 N H],
+        wi [D, 2 d_ff]) kernels side by side (`T5.init_cache`). At batch 1 each product is a
+        kernel or two of its own, which is what a decode step's time goes on. x: [B, 1, D];
+        cache_kv: (k, v) [B, S, N, H] -> (x [B, 1, D], (k, v) with position t written)."""
+        attn, (qkv, wi) = self.self_attn, fused
+        q, k, v = (attn._heads(y) for y in jnp.split(self.self_norm(x) @ qkv, 3, axis=-1))
+        k, v = (
+            jax.lax.dynamic_update_slice_in_dim(c, y, t, 1)
+            for c, y in zip(cache_kv, (k, v), strict=True)
+        )
+        x = x + attn.out(q, k, v, self_bias, self_mask)
+        q = self.cross_attn.query(self.cross_norm(x))
+        x = x + self.cross_attn.out(q, *cross_kv, None, cross_mask)
+        gate, up = jnp.split(self.mlp_norm(x) @ wi, 2, axis=-1)
+        return x + self.mlp.wo(jax.nn.gelu(gate, approximate=True) * up), (k, v)
+
 
 class Stack(nnx.Module):
     """Blocks with one relative position bias (owned by layer 0 in HF, shared by all layers) and
@@ -254,6 +272,9 @@ class KVCache(NamedTuple):
     cross_k: tuple[jax.Array, ...]  # per decoder layer [B, L, N, H]
     cross_v: tuple[jax.Array, ...]
     enc_mask: jax.Array  # [B, L] bool
+    # Per decoder layer, in the compute dtype: the self-attention's q, k, v kernels side by side
+    # [D, 3 N H] and the MLP's wi_0, wi_1 [D, 2 d_ff] (see `DecoderBlock.step`).
+    fused: tuple[tuple[jax.Array, jax.Array], ...]
 
     def select(self, rows: jax.Array) -> "KVCache":
         """Reorder the self-attention rows (beam search). rows: [B] int indices into the batch,
@@ -364,6 +385,7 @@ class T5(nnx.Module):
             tuple(k for k, _ in cross),
             tuple(v for _, v in cross),
             enc_mask,
+            tuple(_fused_kernels(b, cfg.dtype) for b in self.decoder.blocks),
         )
 
     def decode_step(
@@ -383,15 +405,25 @@ class T5(nnx.Module):
         cross_mask = cache.enc_mask[:, None, None, :]
         new_k, new_v = [], []
         for i, block in enumerate(dec.blocks):
-            k, v = block.self_attn.keys_values(block.self_norm(x))
-            k = jax.lax.dynamic_update_slice_in_dim(cache.self_k[i], k, t, axis=1)
-            v = jax.lax.dynamic_update_slice_in_dim(cache.self_v[i], v, t, axis=1)
+            cross_kv = (cache.cross_k[i], cache.cross_v[i])
+            x, (k, v) = block.step(
+                x, t, (cache.self_k[i], cache.self_v[i]), cache.fused[i], bias, self_mask,
+                cross_kv, cross_mask,
+            )  # fmt: skip
             new_k.append(k)
             new_v.append(v)
-            cross_kv = (cache.cross_k[i], cache.cross_v[i])
-            x = block(x, (k, v), bias, self_mask, cross_kv, cross_mask, None)
         logits = self.logits(dec.final_norm(x))[:, 0]
         return logits, cache._replace(self_k=tuple(new_k), self_v=tuple(new_v))
+
+
+def _fused_kernels(block: DecoderBlock, dtype: str) -> tuple[jax.Array, jax.Array]:
+    """A decoder block's (q|k|v, wi_0|wi_1) kernels side by side, cast to `dtype`."""
+    attn, mlp = block.self_attn, block.mlp
+
+    def side_by_side(*dense: Dense) -> jax.Array:
+        return jnp.concatenate([d.kernel[...] for d in dense], axis=1).astype(dtype)
+
+    return side_by_side(attn.q, attn.k, attn.v), side_by_side(mlp.wi_0, mlp.wi_1)
 
 
 def _check(x: jax.Array, ndim: int, name: str, last: int) -> None:
