@@ -25,7 +25,11 @@ WANT=" $* "
 
 . benchmarks/job.sh
 
-# The learning runs first: they need the session's longest stretch. 2,048 episodes with the
+# Batch-1 action latency with the fused decode step (q|k|v and wi_0|wi_1 as one product each),
+# two minutes: the goal is 20 ms (27.8 ms on one H200 before the fusion).
+job infer_small 240 python -m experiments.bench infer --preset small --sampler voxel --num-beams 1 \
+  --json "$OUT/infer_small.json"
+# The learning runs next: they need the session's longest stretch. 2,048 episodes with the
 # fixed sim workspace (354 s on one H200 before it; 1,024 took 254 s on one H100); a run cut by
 # its limit resumes with the shards it finished.
 job generate_calvin 620 python -m experiments.generate_data --config generate_calvin \
