@@ -25,11 +25,7 @@ WANT=" $* "
 
 . benchmarks/job.sh
 
-# Batch-1 action latency with the fused decode step (q|k|v and wi_0|wi_1 as one product each),
-# two minutes: the goal is 20 ms (27.8 ms on one H200 before the fusion).
-job infer_small 240 python -m experiments.bench infer --preset small --sampler voxel --num-beams 1 \
-  --json "$OUT/infer_small.json"
-# The learning runs next: they need the session's longest stretch. 2,048 episodes with the
+# The learning runs first: they need the session's longest stretch. 2,048 episodes with the
 # fixed sim workspace (354 s on one H200 before it; 1,024 took 254 s on one H100); a run cut by
 # its limit resumes with the shards it finished.
 job generate_calvin 620 python -m experiments.generate_data --config generate_calvin \
@@ -54,6 +50,10 @@ job offline_3d_2048 400 python -m experiments.evaluate --suite offline \
 job offline_2d_2048 400 python -m experiments.evaluate --suite offline \
   --checkpoint runs/pretrain_small_2d --offline.max-samples 2048 --out "$OUT/offline_2d_2048" &
 wait
+# Batch-1 action latency with the fused decode step (q|k|v and wi_0|wi_1 as one product each),
+# two minutes: the goal is 20 ms (27.8 ms on one H200 before the fusion).
+job infer_small 240 python -m experiments.bench infer --preset small --sampler voxel --num-beams 1 \
+  --json "$OUT/infer_small.json"
 # The whole env table at batch 4096 with the flat caster's geoms on the leading axis (now its
 # only layout): alone, control with render compiled in 63 s and rendering 3 s on one H100.
 job env_4096 420 python -m experiments.bench env --batch-sizes 4096 --no-gl \
