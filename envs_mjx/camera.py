@@ -314,13 +314,14 @@ def render(
     cast = raycast.CASTERS[backend]
 
     def tile(x):  # one tile of one view -> distance, geom id, brightness [P]
-        view, directions, bounds = x
+        view, directions, bounds = x  # camera-frame z = 1 rays: distance along them is z-depth
         pnt, rot = origin[view], rotation[view]
-        vec = rot @ directions  # camera-frame z = 1 rays: distance along them is z-depth
-        dist, geom, normal = cast(camera, m, d, pnt, rot, vec, bounds)
-        # Lambert, with the normal turned to face the camera.
-        cos = light @ normal * -jnp.sign(jnp.sum(normal * vec, axis=0))
-        cos = cos / jnp.maximum(jnp.linalg.norm(normal, axis=0), raycast.TINY)
+        dist, geom, n = cast(camera, m, d, pnt, rot, directions, bounds)  # camera-frame normal
+        # Lambert in the camera frame, with the normal turned to face the camera.
+        lit = light @ rot
+        cos = lit[0] * n[0] + lit[1] * n[1] + lit[2] * n[2]
+        cos = cos * -jnp.sign(n[0] * directions[0] + n[1] * directions[1] + n[2])
+        cos = cos / jnp.maximum(jnp.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]), raycast.TINY)
         return dist, geom, cfg.ambient + cfg.diffuse * jnp.maximum(cos, 0.0)
 
     if backend == "flat":  # whole views side by side: one program over every pixel

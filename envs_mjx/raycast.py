@@ -1,10 +1,16 @@
 """The camera's ray casters: `mujoco.mjx.ray`'s intersection tests over many pixels at once.
 
-Each caster takes one tile of one view: origin `pnt: [3]`, camera rotation `rot: [3, 3]`, world
-rays `vec: [3, P]` (component-major, so that the fused caster reads contiguous rows) with
-camera-frame z = 1, and the tile's edges `bounds: [4]`. It returns the distance along `vec`
-(= z-depth; inf on a miss), the geom id (-1 on a miss) and an unnormalised world-frame surface
-normal [3, P]. `envs_mjx.camera` documents when to use which.
+Each caster takes one tile of one view: origin `pnt: [3]`, camera rotation `rot: [3, 3]`
+(camera to world), the camera-frame pixel rays `dirs: [3, P]` (component-major, so that the
+fused caster reads contiguous rows) with z = 1, and the tile's edges `bounds: [4]`. It returns
+the distance along the rays (= z-depth; inf on a miss), the geom id (-1 on a miss) and an
+unnormalised camera-frame surface normal as 3 [P] arrays (x, y, z). `envs_mjx.camera` documents
+when to use which.
+
+The primitive casters never form the world-frame rays: each geom's rays are its rotation
+`rot_g^T rot` applied to the camera-frame rays, which with z = 1 takes 6 multiply-adds per
+component pair instead of 9, and the normal goes back to the camera frame through the same
+matrix.
 """
 
 from typing import TYPE_CHECKING
@@ -25,14 +31,14 @@ _RAY_GEOMGROUP = tuple(int(g == _SHOWN) for g in range(mujoco.mjNGROUP))
 TINY = 1e-12  # stands in for a zero ray component or quadratic coefficient
 
 
-def _cast_mjx(camera: "Camera", m: mjx.Model, d: mjx.Data, pnt, rot, vec, bounds):
+def _cast_mjx(camera: "Camera", m: mjx.Model, d: mjx.Data, pnt, rot, dirs, bounds):
     """`mjx.ray` per pixel, normals afterwards from the hit point in the hit geom's frame."""
-    del rot, bounds  # mjx.ray tests every visible geom against every ray
+    del bounds  # mjx.ray tests every visible geom against every ray
     # Hidden geoms go to a group the casts exclude, so mjx.ray drops them at trace time.
     m = m.replace(geom_group=np.where(camera.visible, _SHOWN, _HIDDEN).astype(np.int32))
     if m.mat_rgba.shape[0] == 0:  # mjx.ray indexes mat_rgba even when no geom has a material
         m = m.replace(mat_rgba=jnp.ones((1, 4), m.geom_rgba.dtype))
-    vec = vec.T
+    vec = (rot @ dirs).T  # world-frame rays [P, 3]
     dist, geom = jax.vmap(lambda v: mjx.ray(m, d, pnt, v, _RAY_GEOMGROUP))(vec)
     dist = jnp.where(geom < 0, jnp.inf, dist)
     g = jnp.maximum(geom, 0)
@@ -49,33 +55,50 @@ def _cast_mjx(camera: "Camera", m: mjx.Model, d: mjx.Data, pnt, rot, vec, bounds
         [p, p - on_axis, p / jnp.maximum(size, TINY) ** 2, jax.nn.one_hot(box_axis, 3) * p],
         default=jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0]), p.shape),  # planes
     )
-    normal = jnp.einsum("nij,nj->ni", xmat, local)
+    normal = jnp.einsum("nij,nj->ni", xmat, local) @ rot  # world, then camera frame
     # mjx.ray does not say which triangle it hit: a mesh is shaded as if it faced the camera.
-    return dist, geom, jnp.where(kind == int(_G.mjGEOM_MESH), -vec, normal).T
+    normal = jnp.where(kind == int(_G.mjGEOM_MESH), -dirs.T, normal)
+    return dist, geom, [normal[:, 0], normal[:, 1], normal[:, 2]]
+
+
+def _roots(a, b, c):
+    """Both roots x0 <= x1 of a x^2 + 2 b x + c = 0 (a > 0) and whether they are real, as
+    mjx.ray solves it; one division (a reciprocal) for the two."""
+    det = b * b - a * c
+    root = jnp.sqrt(jnp.maximum(det, 0.0))
+    inv = 1.0 / a
+    return (-b - root) * inv, (-b + root) * inv, det >= mujoco.mjMINVAL
+
+
+def _smallest(x0, x1, ok):
+    """The smallest of two real roots that is >= 0 (inf if none)."""
+    return jnp.where(ok & (x0 >= 0), x0, jnp.where(ok & (x1 >= 0), x1, jnp.inf))
 
 
 def _quadratic(a, b, c):
     """Smallest root x >= 0 of a x^2 + 2 b x + c = 0 (inf if none), as mjx.ray solves it."""
-    det = b * b - a * c
-    root = jnp.sqrt(jnp.maximum(det, 0.0))
-    x0, x1 = (-b - root) / a, (-b + root) / a
-    ok = det >= mujoco.mjMINVAL
-    return jnp.where(ok & (x0 >= 0), x0, jnp.where(ok & (x1 >= 0), x1, jnp.inf))
+    return _smallest(*_roots(a, b, c))
 
 
 def _dot(a, b):
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
-def _to_frame(rot, x):
-    """Components of rot^T x: a vector `x` (3 arrays) in the frame of rotations `rot: [..., 3, 3]`;
-    the result broadcasts the two."""
-    return [sum(rot[..., j, i] * x[j] for j in range(3)) for i in range(3)]
+def _entries(a: jax.Array) -> list:
+    """The entries of rotations `a: [..., 3, 3]` as a 3 x 3 nested list of [...] arrays."""
+    return [[a[..., i, j] for j in range(3)] for i in range(3)]
 
 
-def _from_frame(rot, x):
-    """Components of rot x: a vector `x` (3 arrays) from the frame of `rot: [..., 3, 3]`."""
-    return [sum(rot[..., i, j] * x[j] for j in range(3)) for i in range(3)]
+def _to_frame(a: list, x: list) -> list:
+    """Components of a^T x for rotations `a` (nested entries, `_entries`) and a vector `x` (3
+    arrays): x, given in the frame `a` maps to, back in the frame it maps from. Broadcasts."""
+    return [a[0][i] * x[0] + a[1][i] * x[1] + a[2][i] * x[2] for i in range(3)]
+
+
+def _rays_in(a: list, dirs) -> list:
+    """Components of a d for the camera-frame rays d = (dirs[0], dirs[1], 1): the rays in the
+    frame the rotations `a` (nested entries) map the camera frame to. Broadcasts."""
+    return [a[i][0] * dirs[0] + a[i][1] * dirs[1] + a[i][2] for i in range(3)]
 
 
 def _box_slabs(size, p, v):
@@ -121,12 +144,24 @@ def _hit_primitive(kind: int, size, p, v) -> jax.Array:
     if kind == _G.mjGEOM_CAPSULE:
         radius, half = size[0], size[1]
         a = jnp.maximum(v[0] * v[0] + v[1] * v[1], TINY)
-        t = _quadratic(a, v[0] * p[0] + v[1] * p[1], p[0] ** 2 + p[1] ** 2 - radius**2)
+        radial = p[0] ** 2 + p[1] ** 2 - radius**2
+        x0, x1, ok = _roots(a, v[0] * p[0] + v[1] * p[1], radial)
+        t = _smallest(x0, x1, ok)
         t = jnp.where(jnp.abs(p[2] + t * v[2]) <= half, t, jnp.inf)
-        for side in (1.0, -1.0):  # the cap spheres, each only beyond its end of the axis
-            c = [p[0], p[1], p[2] - side * half]
-            t_cap = _quadratic(vv, vp - side * half * v[2], _dot(c, c) - radius**2)
-            t = jnp.where((side * (p[2] + t_cap * v[2]) >= half) & (t_cap < t), t_cap, t)
+        # Only one cap sphere can be met first: the one beyond the end where the ray enters the
+        # infinite cylinder (x0), or leaves it (x1) from inside the capsule. Between that point
+        # and the cap the ray is inside the cylinder but outside the capsule, so its z stays
+        # beyond that end. mjx.ray tests both caps; this gives the same nearest hit.
+        top, bottom = (p[2] - half) ** 2, (p[2] + half) ** 2  # squared axial offsets of the ends
+        inside = (radial <= 0) & (
+            (jnp.abs(p[2]) <= half) | (radial + jnp.minimum(top, bottom) <= 0)
+        )
+        up = p[2] + jnp.where(inside, x1, x0) * v[2] >= 0
+        side = jnp.where(up, 1.0, -1.0)
+        # Either root on the cap's own half: from inside the capsule the exit is the far root.
+        c0, c1, ok = _roots(vv, vp - side * half * v[2], radial + jnp.where(up, top, bottom))
+        for x in (c0, c1):
+            t = jnp.where(ok & (x >= 0) & (side * (p[2] + x * v[2]) >= half) & (x < t), x, t)
         return t
     if kind == _G.mjGEOM_BOX:
         _, _, near, far = _box_slabs(size, p, v)
@@ -228,11 +263,13 @@ def _geom_groups(camera: "Camera", m: mjx.Model, d: mjx.Data):
         yield kind, tri, xs + (() if tri is None else (tri,))
 
 
-def _hit(kind: int, pnt, vec_c, carry, x):
-    """Carry (distance, geom id, world normal) after testing the rays against one geom `x`."""
+def _hit(kind: int, pnt, rot, dirs, carry, x):
+    """Carry (distance, geom id, camera-frame normal) after testing the rays against one geom
+    `x`."""
     (dist, geom, normal), (g, rot_g, pos_g, size_g) = carry, x[:4]
     p = rot_g.T @ (pnt - pos_g)  # the ray origin in the geom frame
-    v = _to_frame(rot_g, vec_c)
+    a = _entries(rot_g.T @ rot)  # camera frame -> geom frame
+    v = _rays_in(a, dirs)
     if kind == _G.mjGEOM_MESH:
         t, local = _hit_mesh(x[4], p, v)
     else:
@@ -240,33 +277,31 @@ def _hit(kind: int, pnt, vec_c, carry, x):
         t = _hit_primitive(kind, size_g, p, v)
         local = _primitive_normal(kind, size_g, p, v, t)
     take = t < dist
-    normal = [jnp.where(take, w, n) for w, n in zip(_from_frame(rot_g, local), normal, strict=True)]
+    normal = [jnp.where(take, w, n) for w, n in zip(_to_frame(a, local), normal, strict=True)]
     return jnp.where(take, t, dist), jnp.where(take, g, geom), normal
 
 
-def _empty(vec: jax.Array):
-    shape = vec.shape[1:]
-    zero = jnp.zeros(shape, vec.dtype)
-    return jnp.full(shape, jnp.inf, vec.dtype), jnp.full(shape, -1, jnp.int32), [zero] * 3
+def _empty(dirs: jax.Array):
+    shape = dirs.shape[1:]
+    zero = jnp.zeros(shape, dirs.dtype)
+    return jnp.full(shape, jnp.inf, dirs.dtype), jnp.full(shape, -1, jnp.int32), [zero] * 3
 
 
-def _cast_fused(camera: "Camera", m: mjx.Model, d: mjx.Data, pnt, rot, vec, bounds):
+def _cast_fused(camera: "Camera", m: mjx.Model, d: mjx.Data, pnt, rot, dirs, bounds):
     """The same tests as mjx.ray, one geom per step of a scan over the visible geoms of each
     type, each step over the whole tile in [P] arrays that XLA fuses into a few vectorised loops.
     A geom whose bounding sphere misses the tile's frustum is skipped (`lax.cond`), so a pixel
     pays for the geoms near it, not for the scene; under vmap the skip becomes a select."""
-    vec_c = [vec[0], vec[1], vec[2]]
-    carry = _empty(vec)
+    carry = _empty(dirs)
     for kind, tri, xs in _geom_groups(camera, m, d):
         keep = _in_tile((xs[2] - pnt) @ rot, _bound(kind, xs[3], tri), bounds)
 
         def step(carry, x, kind=kind):
-            hit = lambda c: _hit(kind, pnt, vec_c, c, x)  # noqa: E731
+            hit = lambda c: _hit(kind, pnt, rot, dirs, c, x)  # noqa: E731
             return jax.lax.cond(x[-1], hit, lambda c: c, carry), None
 
         carry, _ = jax.lax.scan(step, carry, xs + (keep,))
-    dist, geom, normal = carry
-    return dist, geom, jnp.stack(normal)
+    return carry
 
 
 def _nearest(a, b):
@@ -275,52 +310,58 @@ def _nearest(a, b):
     return jnp.where(take, b[0], a[0]), jnp.where(take, b[1], a[1])
 
 
-def _cast_flat(camera: "Camera", m: mjx.Model, d: mjx.Data, pnt, rot, vec, bounds):
+def _cast_flat(camera: "Camera", m: mjx.Model, d: mjx.Data, pnt, rot, dirs, bounds):
     """The fused caster's tests of every pixel against every visible geom, nothing culled, in
     shapes that XLA fuses on a GPU. Per geom type, the rays against all its geoms are one
     elementwise [G, P] program that a single variadic `lax.reduce` over the geoms (the leading
     axis: on a GPU one pixel per lane, looping over the geoms) turns into the nearest hit per
     pixel, so the [G, P] values need never be stored. With the geoms on the minor axis instead
     (rows of 5-20 geoms per pixel) one H100 rendered 76k frames/s, against 151k this way. The
-    normal is then worked out for each pixel's nearest geom only. Meshes are tested geom by geom
-    as in `_cast_fused`.
+    normal is then worked out for each pixel's nearest geom only, from its type's test redone
+    on that geom at the hit distance, with the per-geom values gathered component by component.
+    Meshes are tested geom by geom as in `_cast_fused`.
 
     Ties go to the geom earlier in `_geom_groups` order (by type, then id), as in `_cast_fused`:
     the types are combined in that order taking strictly nearer hits, and meshes come last."""
-    del rot, bounds
-    vec_c = [vec[0], vec[1], vec[2]]
-    dist, geom, _ = _empty(vec)
+    del bounds
+    dist, geom, _ = _empty(dirs)
     kinds, meshes = [], []
     for kind, _, xs in _geom_groups(camera, m, d):
         if kind == _G.mjGEOM_MESH:
             meshes.append(xs)
             continue
         kinds.append(kind)
-        ids, rot_g, pos_g, size_g = (jnp.asarray(x)[:, None] for x in xs)  # [G, 1, ...]
-        p = _to_frame(rot_g, [pnt[j] - pos_g[..., j] for j in range(3)])  # 3 x [G, 1]
-        v = _to_frame(rot_g, [x[None, :] for x in vec_c])  # 3 x [G, P]
-        t = _hit_primitive(kind, [size_g[..., i] for i in range(3)], p, v)
+        ids, rot_g, pos_g, size_g = (jnp.asarray(x) for x in xs)
+        frame = jnp.swapaxes(rot_g, -1, -2) @ rot  # [G, 3, 3]: camera frame -> geom frame
+        p = jnp.einsum("gji,gj->gi", rot_g, pnt - pos_g)  # ray origin in each geom's frame
+        v = _rays_in(_entries(frame[:, None]), dirs)  # 3 x [G, P]
+        t = _hit_primitive(
+            kind, [size_g[:, i, None] for i in range(3)], [p[:, i, None] for i in range(3)], v
+        )
         t = jnp.broadcast_to(t, v[0].shape)
         init = (jnp.array(jnp.inf, t.dtype), jnp.array(np.iinfo(np.int32).max, jnp.int32))
-        near = jax.lax.reduce((t, jnp.broadcast_to(ids, t.shape)), init, _nearest, (0,))
+        near = jax.lax.reduce((t, jnp.broadcast_to(ids[:, None], t.shape)), init, _nearest, (0,))
         take = near[0] < dist  # only strictly nearer: ties stay with the earlier type
         dist, geom = jnp.where(take, near[0], dist), jnp.where(take, near[1], geom)
-    # The nearest geom's normal, from its type's test redone on that geom at the hit distance.
+    # The per-geom values every pixel needs for its normal, one row each, gathered by hit geom.
+    frame = jnp.swapaxes(d.geom_xmat, -1, -2) @ rot  # [ngeom, 3, 3]
+    origin = jnp.einsum("gji,gj->gi", d.geom_xmat, pnt - d.geom_xpos)
+    table = jnp.concatenate([frame.reshape(-1, 9), origin, m.geom_size], axis=1).T  # [15, ngeom]
     g = jnp.maximum(geom, 0)
-    rot_g, pos_g, size_g = d.geom_xmat[g], d.geom_xpos[g], m.geom_size[g]  # [P, 3, 3], [P, 3] x 2
+    rows = jnp.take(table, g, axis=1)  # [15, P]
+    frame_p = [[rows[3 * i + j] for j in range(3)] for i in range(3)]
+    p, size_p = [rows[9 + i] for i in range(3)], [rows[12 + i] for i in range(3)]
+    v = _rays_in(frame_p, dirs)
     hit_kind = jnp.where(geom < 0, -1, jnp.asarray(camera.geom_type)[g])
-    p = _to_frame(rot_g, [pnt[j] - pos_g[:, j] for j in range(3)])
-    v = _to_frame(rot_g, vec_c)
     local = [jnp.zeros_like(dist)] * 3
     for kind in kinds:
-        n = _primitive_normal(kind, list(size_g.T), p, v, dist)
+        n = _primitive_normal(kind, size_p, p, v, dist)
         local = [jnp.where(hit_kind == kind, a, b) for a, b in zip(n, local, strict=True)]
-    carry = dist, geom, _from_frame(rot_g, local)
+    carry = dist, geom, _to_frame(frame_p, local)
     for xs in meshes:
         for i in range(len(xs[0])):
-            carry = _hit(_G.mjGEOM_MESH, pnt, vec_c, carry, tuple(x[i] for x in xs))
-    dist, geom, normal = carry
-    return dist, geom, jnp.stack(normal)
+            carry = _hit(_G.mjGEOM_MESH, pnt, rot, dirs, carry, tuple(x[i] for x in xs))
+    return carry
 
 
 CASTERS = {"fused": _cast_fused, "flat": _cast_flat, "mjx": _cast_mjx}

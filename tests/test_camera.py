@@ -426,9 +426,9 @@ def cast_views(camera: cam.Camera, mx: mjx.Model, data: mjx.Data, backend: str):
         outs = []
         for v in range(camera.num_views):
             pnt, rot = c2w[v, :3, 3], c2w[v, :3, :3]
-            vec = rot @ camera.tile_directions[v, 0]
-            bounds = camera.tile_bounds[v, 0]
-            outs.append(raycast.CASTERS[backend](camera, mx, d, pnt, rot, vec, bounds))
+            dirs, bounds = camera.tile_directions[v, 0], camera.tile_bounds[v, 0]
+            dist, geom, normal = raycast.CASTERS[backend](camera, mx, d, pnt, rot, dirs, bounds)
+            outs.append((dist, geom, jnp.stack(normal)))
         return jax.tree.map(lambda *x: jnp.stack(x), *outs)
 
     return jax.tree.map(np.asarray, jax.jit(jax.vmap(one))(data))
@@ -457,6 +457,62 @@ def test_flat_caster_matches_fused(scene, batch):
         assert np.sum(unit[0] * unit[1], axis=-1).min() > 0.999
     seen = set(np.unique(geom)) - {-1}
     assert seen == {twins.geom(n).id for n in ("floor", "box_a", "ball_a")}, seen
+
+
+def _first_crossing(p: np.ndarray, v: np.ndarray, radius: float, half: float) -> np.ndarray:
+    """Brute force: the first t >= 0 where the ray p + t v crosses a capsule's surface (z axis),
+    from a fine march over t in [0, 1] refined by bisection; inf if it never does."""
+
+    def outside(t):  # signed distance to the capsule, > 0 outside
+        q = p[:, None] + t[..., None] * v[:, None]
+        axis = np.zeros_like(q)
+        axis[..., 2] = np.clip(q[..., 2], -half, half)
+        return np.linalg.norm(q - axis, axis=-1) - radius
+
+    t = np.broadcast_to(np.linspace(0.0, 1.0, 20001), (len(p), 20001))
+    sign = np.sign(outside(t))
+    change = sign != sign[:, :1]
+    first = np.argmax(change, axis=1)
+    lo, hi = t[np.arange(len(p)), first - 1], t[np.arange(len(p)), first]
+    start = sign[:, 0]
+    for _ in range(40):
+        mid = (lo + hi) / 2
+        same = np.sign(outside(mid[:, None]))[:, 0] == start
+        lo, hi = np.where(same, mid, lo), np.where(same, hi, mid)
+    return np.where(change.any(axis=1), hi, np.inf)
+
+
+def test_capsule_hit_matches_brute_force():
+    """The capsule test (the side, then only the cap on the entry side) finds the first surface
+    crossing: rays from outside, from inside the capsule (its exit), from inside the infinite
+    cylinder beyond an end, and parallel to the axis."""
+    radius, half = 0.03, 0.06
+    rng = np.random.default_rng(0)
+    n = 3000
+    p = rng.uniform([-0.12, -0.12, -0.2], [0.12, 0.12, 0.2], (n, 3))
+    p[:300] *= [0.2, 0.2, 0.9]  # inside the capsule or its cylinder
+    p[300:600, :2] *= 0.15  # above or below an end, inside the infinite cylinder
+    # Aim most rays at points near the capsule, so that they hit; the rest point anywhere.
+    aim = rng.uniform([-radius, -radius, -half - radius], [radius, radius, half + radius], (n, 3))
+    v = np.where(rng.uniform(size=(n, 1)) < 0.8, aim - p, rng.normal(size=(n, 3)))
+    v[600:700, :2] = 0.0  # parallel to the axis
+    v = 0.5 * v / np.linalg.norm(v, axis=1, keepdims=True)  # length 0.5: t in [0, 1] spans 0.5 m
+    want = _first_crossing(p, v, radius, half)
+    got = np.asarray(
+        raycast._hit_primitive(
+            mujoco.mjtGeom.mjGEOM_CAPSULE,
+            [jnp.float32(radius), jnp.float32(half), jnp.float32(0.0)],
+            [jnp.asarray(p[:, i], jnp.float32) for i in range(3)],
+            [jnp.asarray(v[:, i], jnp.float32) for i in range(3)],
+        )
+    )
+    hit = np.isfinite(want)
+    axis = np.zeros_like(p)
+    axis[:, 2] = np.clip(p[:, 2], -half, half)
+    inside = np.linalg.norm(p - axis, axis=1) < radius
+    assert 0.4 < hit.mean() < 0.95 and inside.sum() > 50  # hits, misses and exits
+    np.testing.assert_array_equal(np.isfinite(got), hit)
+    np.testing.assert_allclose(got[hit], want[hit], atol=2e-5)
 
 
 def test_lowers_for_tpu(scene, batch):
