@@ -13,7 +13,9 @@
 # command buffers, bench train at batch 128 and 256 (without the head), the 2D-only run on
 # 2,048 episodes with its head (14,688 steps, on the old sim workspace and box bins, so it runs
 # again below), the flat caster's leading layout alone (render 150.8k frames/s, control with
-# render 44.4k steps/s; now its only layout), bench infer with bfloat16 weights. The dataset is not kept
+# render 44.4k steps/s; now its only layout), bench infer with bfloat16 weights, bench infer with
+# the fused decode step (24.5 ms on one H200), bench train at batch 256 with the one-hot
+# embedding (with the head and T5 alone), the flat caster's profile. The dataset is not kept
 # between sessions: the pretraining jobs need generate_calvin in the same session (about 6
 # minutes on one H200).
 set -uo pipefail
@@ -25,7 +27,11 @@ WANT=" $* "
 
 . benchmarks/job.sh
 
-# The learning runs first: they need the session's longest stretch. 2,048 episodes with the
+# The flat caster with camera-frame rays and one cap test per capsule, rendering alone at batch
+# 4096 (about 90 s with the compile): 159.7k frames/s on one H200 before the change.
+job render_4096 200 python -m experiments.bench env --parts render --batch-sizes 4096 --no-gl \
+  --camera-backend flat --json "$OUT/render_4096.json"
+# The learning runs next: they need the session's longest stretch. 2,048 episodes with the
 # fixed sim workspace (354 s on one H200 before it; 1,024 took 254 s on one H100); a run cut by
 # its limit resumes with the shards it finished.
 job generate_calvin 620 python -m experiments.generate_data --config generate_calvin \
@@ -50,16 +56,10 @@ job offline_3d_2048 400 python -m experiments.evaluate --suite offline \
 job offline_2d_2048 400 python -m experiments.evaluate --suite offline \
   --checkpoint runs/pretrain_small_2d --offline.max-samples 2048 --out "$OUT/offline_2d_2048" &
 wait
-# Batch-1 action latency with the fused decode step (q|k|v and wi_0|wi_1 as one product each),
-# two minutes: the goal is 20 ms (27.8 ms on one H200 before the fusion).
-job infer_small 240 python -m experiments.bench infer --preset small --sampler voxel --num-beams 1 \
-  --json "$OUT/infer_small.json"
 # The whole env table at batch 4096 with the flat caster's geoms on the leading axis (now its
 # only layout): alone, control with render compiled in 63 s and rendering 3 s on one H100.
 job env_4096 420 python -m experiments.bench env --batch-sizes 4096 --no-gl \
   --camera-backend flat --json "$OUT/env_4096.json"
-job train_b256 300 python -m experiments.bench train --sampler voxel --batch-size 256 --recon.weight 1 \
-  --json "$OUT/train_b256.json"
 # The behaviour-cloning baseline rows of both suites (it records and trains on its own demos).
 job bc_calvin 420 python -m experiments.evaluate --suite calvin --policy bc --chains 1000 \
   --bc.demos 512 --bc.steps 2000 --out "$OUT/bc_calvin"
