@@ -8,9 +8,8 @@ unnormalised camera-frame surface normal as 3 [P] arrays (x, y, z). `envs_mjx.ca
 when to use which.
 
 The primitive casters never form the world-frame rays: each geom's rays are its rotation
-`rot_g^T rot` applied to the camera-frame rays, which with z = 1 takes 6 multiply-adds per
-component pair instead of 9, and the normal goes back to the camera frame through the same
-matrix.
+`rot_g^T rot` applied to the camera-frame rays, which with z = 1 takes 6 multiply-adds per geom
+and pixel instead of 9, and the normal goes back to the camera frame through the same matrix.
 """
 
 from typing import TYPE_CHECKING
@@ -125,8 +124,8 @@ def _hit_primitive(kind: int, size, p, v) -> jax.Array:
     """Distance (inf on a miss) along rays to primitives of one type, each in its own frame.
 
     `size`, the ray origins `p` and directions `v` are 3 arrays each (x, y, z components) that
-    broadcast together: scalars of one geom against [N] pixels, or [G] rows of G geoms against
-    [N, G] directions. Same surfaces as mjx.ray's tests (a plane only from its front, within its
+    broadcast together: scalars of one geom against [N] pixels, or [G, 1] columns of G geoms
+    against [G, N] directions. Same surfaces as mjx.ray's tests (a plane only from its front, within its
     size when that is > 0)."""
     vv, vp = _dot(v, v), _dot(v, p)
     if kind == _G.mjGEOM_PLANE:
