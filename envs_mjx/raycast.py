@@ -347,7 +347,7 @@ def _cast_flat(camera: "Camera", m: mjx.Model, d: mjx.Data, pnt, rot, dirs, boun
     origin = jnp.einsum("gji,gj->gi", d.geom_xmat, pnt - d.geom_xpos)
     table = jnp.concatenate([frame.reshape(-1, 9), origin, m.geom_size], axis=1).T  # [15, ngeom]
     g = jnp.maximum(geom, 0)
-    rows = jnp.take(table, g, axis=1)  # [15, P]
+    rows = [row[g] for row in table]  # 15 x [P]: one gather per value, which XLA fuses
     frame_p = [[rows[3 * i + j] for j in range(3)] for i in range(3)]
     p, size_p = [rows[9 + i] for i in range(3)], [rows[12 + i] for i in range(3)]
     v = _rays_in(frame_p, dirs)
