@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
+from jax.experimental.layout import Layout, with_layout_constraint
 
 from vla3d_jax.models.layers import (
     Attention,
@@ -209,23 +210,39 @@ class DecoderBlock(nnx.Module):
         x = x + self.dropout(self.cross_attn.out(q, *cross_kv, None, cross_mask), **drop)
         return x + self.dropout(self.mlp(self.mlp_norm(x), rngs=rngs), **drop)
 
-    def step(self, x, t, cache_kv, fused, self_bias, self_mask, cross_kv, cross_mask):
-        """`__call__` at one position for KV-cached decoding (no dropout), with the q, k and v
-        products as one and the MLP's two input products as one: `fused` = (qkv [D, 3 N H],
-        wi [D, 2 d_ff]) kernels side by side (`T5.init_cache`). At batch 1 each product is a
-        kernel or two of its own, which is what a decode step's time goes on. x: [B, 1, D];
-        cache_kv: (k, v) [B, S, N, H] -> (x [B, 1, D], (k, v) with position t written)."""
-        attn, (qkv, wi) = self.self_attn, fused
-        q, k, v = (attn._heads(y) for y in jnp.split(self.self_norm(x) @ qkv, 3, axis=-1))
-        k, v = (
-            jax.lax.dynamic_update_slice_in_dim(c, y, t, 1)
-            for c, y in zip(cache_kv, (k, v), strict=True)
-        )
-        x = x + attn.out(q, k, v, self_bias, self_mask)
-        q = self.cross_attn.query(self.cross_norm(x))
-        x = x + self.cross_attn.out(q, *cross_kv, None, cross_mask)
-        gate, up = jnp.split(self.mlp_norm(x) @ wi, 2, axis=-1)
-        return x + self.mlp.wo(jax.nn.gelu(gate, approximate=True) * up), (k, v)
+    def step(self, x, t, cache_kv, w, self_bias, self_mask, cross_kv, cross_mask):
+        """`__call__` at one position for KV-cached decoding (no dropout), on the block's
+        `StepWeights` `w`. x: [B, 1, D]; cache_kv: (k [B, S, N, H], v [B, N, H, S]) ->
+        (x [B, 1, D], (k, v) with position t written). cross_kv: (k [B, L, N, H],
+        v [B, N, H, L]); self_bias [1, N, S]; self_mask [1, 1, S] and cross_mask [B, 1, L] bool."""
+        batch, heads = x.shape[0], self.self_attn.num_heads
+        q, k, v = jnp.split(_times(self.self_norm(x), w.qkv), 3, axis=-1)
+        k = jax.lax.dynamic_update_slice_in_dim(cache_kv[0], k.reshape(batch, 1, heads, -1), t, 1)
+        v = jax.lax.dynamic_update_slice_in_dim(cache_kv[1], v.reshape(batch, heads, -1, 1), t, 3)
+        ctx = _step_attend(q.reshape(batch, heads, -1), k, v, self_bias, self_mask)
+        x = x + _times(ctx.reshape(batch, 1, -1), w.o)
+        q = _times(self.cross_norm(x), w.cross_q).reshape(batch, heads, -1)
+        ctx = _step_attend(q, *cross_kv, None, cross_mask)
+        x = x + _times(ctx.reshape(batch, 1, -1), w.cross_o)
+        gate, up = jnp.split(_times(self.mlp_norm(x), w.wi), 2, axis=-1)
+        return x + _times(jax.nn.gelu(gate, approximate=True) * up, w.wo), (k, v)
+
+
+def _times(x: jax.Array, w: jax.Array) -> jax.Array:
+    """x [..., I] times a kernel stored transposed, w [O, I] -> [..., O]."""
+    return jnp.einsum("...i,oi->...o", x, w)
+
+
+def _step_attend(q, k, v, bias, mask) -> jax.Array:
+    """`layers.attend` for one query position with the values' positions last (see
+    `StepWeights`): q [B, N, H], k [B, S, N, H], v [B, N, H, S] -> [B, N, H]. The same float32
+    logits, masking and softmax as `jax.nn.dot_product_attention`'s XLA path."""
+    logits = jnp.einsum("bnh,bsnh->bns", q, k, preferred_element_type=jnp.float32)
+    if bias is not None:
+        logits = logits + bias.astype(jnp.float32)
+    logits = jnp.where(mask, logits, -0.7 * jnp.finfo(jnp.float32).max)
+    probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
+    return jnp.einsum("bns,bnhs->bnh", probs, v)
 
 
 class Stack(nnx.Module):
@@ -263,18 +280,34 @@ def shift_right(targets: jax.Array, start_id: int) -> jax.Array:
     return jnp.concatenate([start, targets[..., :-1]], axis=-1)
 
 
+class StepWeights(NamedTuple):
+    """A decoder block's kernels as the cached step reads them, made once per generate call
+    (`T5.init_cache`): in the compute dtype, each transposed to [out, in], and the q, k, v
+    kernels side by side, as are wi_0 and wi_1. At batch 1 XLA turns each product into a
+    reduction over the input axis; with that axis last it is one kernel, where the [in, out]
+    layout gave two and a product as large as the kernel written and read back. The parameters
+    keep the HF layout, for the converter."""
+
+    qkv: jax.Array  # [3 N H, D]
+    o: jax.Array  # [D, N H]
+    cross_q: jax.Array  # [N H, D]
+    cross_o: jax.Array  # [D, N H]
+    wi: jax.Array  # [2 d_ff, D]: wi_0 then wi_1
+    wo: jax.Array  # [D, d_ff]
+
+
 class KVCache(NamedTuple):
     """Decoder state for generation. Self-attention K/V are preallocated to the static max length
-    and filled one position per step; cross-attention K/V are computed once from the encoder."""
+    and filled one position per step; cross-attention K/V are computed once from the encoder.
+    Values keep their positions last, so that the step's attention, like its products, reduces
+    over the last axis (`StepWeights`)."""
 
     self_k: tuple[jax.Array, ...]  # per decoder layer [B, S_max, N, H]
-    self_v: tuple[jax.Array, ...]
+    self_v: tuple[jax.Array, ...]  # per decoder layer [B, N, H, S_max]
     cross_k: tuple[jax.Array, ...]  # per decoder layer [B, L, N, H]
-    cross_v: tuple[jax.Array, ...]
+    cross_v: tuple[jax.Array, ...]  # per decoder layer [B, N, H, L]
     enc_mask: jax.Array  # [B, L] bool
-    # Per decoder layer, in the compute dtype: the self-attention's q, k, v kernels side by side
-    # [D, 3 N H] and the MLP's wi_0, wi_1 [D, 2 d_ff] (see `DecoderBlock.step`).
-    fused: tuple[tuple[jax.Array, jax.Array], ...]
+    weights: tuple[StepWeights, ...]  # per decoder layer
 
     def select(self, rows: jax.Array) -> "KVCache":
         """Reorder the self-attention rows (beam search). rows: [B] int indices into the batch,
@@ -376,16 +409,17 @@ class T5(nnx.Module):
         if not isinstance(max_len, int) or max_len < 1:
             raise ValueError(f"max_len must be a positive (static) int, got {max_len!r}")
         cfg, batch = self.cfg, enc_out.shape[0]
-        empty = jnp.zeros((batch, max_len, cfg.num_heads, cfg.d_kv), cfg.dtype)
+        keys = jnp.zeros((batch, max_len, cfg.num_heads, cfg.d_kv), cfg.dtype)
+        values = jnp.zeros((batch, cfg.num_heads, cfg.d_kv, max_len), cfg.dtype)
         cross = [b.cross_attn.keys_values(enc_out.astype(cfg.dtype)) for b in self.decoder.blocks]
         n = len(cross)
         return KVCache(
-            (empty,) * n,
-            (empty,) * n,
+            (keys,) * n,
+            (values,) * n,
             tuple(k for k, _ in cross),
-            tuple(v for _, v in cross),
+            tuple(_row_major(jnp.transpose(v, (0, 2, 3, 1))) for _, v in cross),
             enc_mask,
-            tuple(_fused_kernels(b, cfg.dtype) for b in self.decoder.blocks),
+            tuple(_step_weights(b, cfg.dtype) for b in self.decoder.blocks),
         )
 
     def decode_step(
@@ -398,16 +432,17 @@ class T5(nnx.Module):
         """
         dec, max_len = self.decoder, cache.self_k[0].shape[1]
         t = jnp.asarray(t, jnp.int32)
-        x = self.embed(ids[:, None])  # [B, 1, D]
+        # A row of the table, not `embed`: the one-hot product is for the training gradient.
+        x = self.shared.embedding[...][ids[:, None]].astype(self.cfg.dtype)  # [B, 1, D]
         k_pos = jnp.arange(max_len)
-        bias = dec.position_bias(t[None], k_pos)  # [1, N, 1, S_max]
-        self_mask = (k_pos <= t)[None, None, None, :]
-        cross_mask = cache.enc_mask[:, None, None, :]
+        bias = dec.position_bias(t[None], k_pos)[:, :, 0]  # [1, N, S_max]
+        self_mask = (k_pos <= t)[None, None, :]
+        cross_mask = cache.enc_mask[:, None, :]
         new_k, new_v = [], []
         for i, block in enumerate(dec.blocks):
             cross_kv = (cache.cross_k[i], cache.cross_v[i])
             x, (k, v) = block.step(
-                x, t, (cache.self_k[i], cache.self_v[i]), cache.fused[i], bias, self_mask,
+                x, t, (cache.self_k[i], cache.self_v[i]), cache.weights[i], bias, self_mask,
                 cross_kv, cross_mask,
             )  # fmt: skip
             new_k.append(k)
@@ -416,14 +451,29 @@ class T5(nnx.Module):
         return logits, cache._replace(self_k=tuple(new_k), self_v=tuple(new_v))
 
 
-def _fused_kernels(block: DecoderBlock, dtype: str) -> tuple[jax.Array, jax.Array]:
-    """A decoder block's (q|k|v, wi_0|wi_1) kernels side by side, cast to `dtype`."""
-    attn, mlp = block.self_attn, block.mlp
+def _row_major(x: jax.Array) -> jax.Array:
+    """x laid out row-major in memory, on a GPU: XLA would otherwise give a transposed array the
+    layout of its source (no copy), which turns the step's reductions back into column ones."""
+    if jax.default_backend() != "gpu":
+        return x
+    return with_layout_constraint(x, Layout(tuple(range(x.ndim))))
 
-    def side_by_side(*dense: Dense) -> jax.Array:
-        return jnp.concatenate([d.kernel[...] for d in dense], axis=1).astype(dtype)
 
-    return side_by_side(attn.q, attn.k, attn.v), side_by_side(mlp.wi_0, mlp.wi_1)
+def _step_weights(block: DecoderBlock, dtype: str) -> StepWeights:
+    """A decoder block's `StepWeights`."""
+    attn, cross, mlp = block.self_attn, block.cross_attn, block.mlp
+
+    def stacked(*dense: Dense) -> jax.Array:  # [out, in], side by side along out
+        return _row_major(jnp.concatenate([d.kernel[...].T for d in dense], axis=0).astype(dtype))
+
+    return StepWeights(
+        qkv=stacked(attn.q, attn.k, attn.v),
+        o=stacked(attn.o),
+        cross_q=stacked(cross.q),
+        cross_o=stacked(cross.o),
+        wi=stacked(mlp.wi_0, mlp.wi_1),
+        wo=stacked(mlp.wo),
+    )
 
 
 def _check(x: jax.Array, ndim: int, name: str, last: int) -> None:
