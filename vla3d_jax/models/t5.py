@@ -216,21 +216,30 @@ class DecoderBlock(nnx.Module):
         (x [B, 1, D], (k, v) with position t written). cross_kv: (k [B, L, N, H],
         v [B, N, H, L]); self_bias [1, N, S]; self_mask [1, 1, S] and cross_mask [B, 1, L] bool."""
         batch, heads = x.shape[0], self.self_attn.num_heads
-        q, k, v = jnp.split(_times(self.self_norm(x), w.qkv), 3, axis=-1)
+        q, k, v = jnp.split(_norm_times(self.self_norm, x, w.qkv), 3, axis=-1)
         k = jax.lax.dynamic_update_slice_in_dim(cache_kv[0], k.reshape(batch, 1, heads, -1), t, 1)
         v = jax.lax.dynamic_update_slice_in_dim(cache_kv[1], v.reshape(batch, heads, -1, 1), t, 3)
         ctx = _step_attend(q.reshape(batch, heads, -1), k, v, self_bias, self_mask)
         x = x + _times(ctx.reshape(batch, 1, -1), w.o)
-        q = _times(self.cross_norm(x), w.cross_q).reshape(batch, heads, -1)
+        q = _norm_times(self.cross_norm, x, w.cross_q).reshape(batch, heads, -1)
         ctx = _step_attend(q, *cross_kv, None, cross_mask)
         x = x + _times(ctx.reshape(batch, 1, -1), w.cross_o)
-        gate, up = jnp.split(_times(self.mlp_norm(x), w.wi), 2, axis=-1)
+        gate, up = jnp.split(_norm_times(self.mlp_norm, x, w.wi), 2, axis=-1)
         return x + _times(jax.nn.gelu(gate, approximate=True) * up, w.wo), (k, v)
 
 
 def _times(x: jax.Array, w: jax.Array) -> jax.Array:
     """x [..., I] times a kernel stored transposed, w [O, I] -> [..., O]."""
     return jnp.einsum("...i,oi->...o", x, w)
+
+
+def _norm_times(norm: RMSNorm, x: jax.Array, w: jax.Array) -> jax.Array:
+    """`norm(x)` times a kernel w [O, I] that holds the norm's scale (`StepWeights`): x times w,
+    then over the root mean square of x, so that the normalised x is never a kernel's output."""
+    x32 = x.astype(jnp.float32)
+    inv_rms = jax.lax.rsqrt(jnp.mean(jnp.square(x32), axis=-1, keepdims=True) + norm.eps)
+    y = jnp.einsum("...i,oi->...o", x, w, preferred_element_type=jnp.float32)
+    return (y * inv_rms).astype(norm.dtype)
 
 
 def _step_attend(q, k, v, bias, mask) -> jax.Array:
@@ -283,10 +292,13 @@ def shift_right(targets: jax.Array, start_id: int) -> jax.Array:
 class StepWeights(NamedTuple):
     """A decoder block's kernels as the cached step reads them, made once per generate call
     (`T5.init_cache`): in the compute dtype, each transposed to [out, in], and the q, k, v
-    kernels side by side, as are wi_0 and wi_1. At batch 1 XLA turns each product into a
-    reduction over the input axis; with that axis last it is one kernel, where the [in, out]
-    layout gave two and a product as large as the kernel written and read back. The parameters
-    keep the HF layout, for the converter."""
+    kernels side by side, as are wi_0 and wi_1. The kernels after a norm (qkv, cross_q, wi) hold
+    its scale, so the step multiplies the raw residual and divides by its RMS afterwards.
+
+    At batch 1 XLA turns each product into a reduction over the input axis. With that axis last
+    in memory it is one kernel; the [in, out] layout gave two, with a product as large as the
+    kernel written and read back, and the normalised input was a kernel of its own. The
+    parameters keep the HF layout, for the converter."""
 
     qkv: jax.Array  # [3 N H, D]
     o: jax.Array  # [D, N H]
@@ -463,15 +475,19 @@ def _step_weights(block: DecoderBlock, dtype: str) -> StepWeights:
     """A decoder block's `StepWeights`."""
     attn, cross, mlp = block.self_attn, block.cross_attn, block.mlp
 
-    def stacked(*dense: Dense) -> jax.Array:  # [out, in], side by side along out
-        return _row_major(jnp.concatenate([d.kernel[...].T for d in dense], axis=0).astype(dtype))
+    def stacked(*dense: Dense, norm: RMSNorm | None = None) -> jax.Array:
+        """[out, in], side by side along out; times the norm's scale along in."""
+        w = jnp.concatenate([d.kernel[...].T for d in dense], axis=0)
+        if norm is not None:
+            w = w * norm.scale[...]
+        return _row_major(w.astype(dtype))
 
     return StepWeights(
-        qkv=stacked(attn.q, attn.k, attn.v),
+        qkv=stacked(attn.q, attn.k, attn.v, norm=block.self_norm),
         o=stacked(attn.o),
-        cross_q=stacked(cross.q),
+        cross_q=stacked(cross.q, norm=block.cross_norm),
         cross_o=stacked(cross.o),
-        wi=stacked(mlp.wi_0, mlp.wi_1),
+        wi=stacked(mlp.wi_0, mlp.wi_1, norm=block.mlp_norm),
         wo=stacked(mlp.wo),
     )
 
