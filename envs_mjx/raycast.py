@@ -125,8 +125,8 @@ def _hit_primitive(kind: int, size, p, v) -> jax.Array:
 
     `size`, the ray origins `p` and directions `v` are 3 arrays each (x, y, z components) that
     broadcast together: scalars of one geom against [N] pixels, or [G, 1] columns of G geoms
-    against [G, N] directions. Same surfaces as mjx.ray's tests (a plane only from its front, within its
-    size when that is > 0)."""
+    against [G, N] directions. Same surfaces as mjx.ray's tests (a plane only from its front,
+    within its size when that is > 0)."""
     vv, vp = _dot(v, v), _dot(v, p)
     if kind == _G.mjGEOM_PLANE:
         t = -p[2] / jnp.minimum(v[2], -TINY)

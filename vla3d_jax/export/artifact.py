@@ -25,6 +25,7 @@ from flax import nnx
 from safetensors.numpy import load_file, save_file
 
 from vla3d_jax.export.policy import PROMPTS, VLAPolicy
+from vla3d_jax.models import t5
 from vla3d_jax.runtime import write_json
 
 FORMAT_VERSION = 1
@@ -100,6 +101,13 @@ def _pure_step(policy: VLAPolicy):
     return fn
 
 
+def export_portable(fn, platforms, *specs) -> jax.export.Exported:
+    """`jax.export` of the jitted `fn` for `platforms` at `specs`, traced under
+    `t5.portable_layouts` (an exported program may not hold layout constraints)."""
+    with t5.portable_layouts():
+        return jax.export.export(fn, platforms=tuple(platforms))(*specs)
+
+
 def export_policy(
     policy: VLAPolicy, out_dir: str | Path, platforms: Sequence[str] = PLATFORMS
 ) -> dict[str, Any]:
@@ -113,9 +121,7 @@ def export_policy(
     (batch,) = jax.export.symbolic_shape("b")
     obs, ids, mask = input_specs(policy, batch)
     param_specs = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype), pure)
-    exported = jax.export.export(jax.jit(_pure_step(policy)), platforms=tuple(platforms))(
-        param_specs, obs, ids, mask
-    )
+    exported = export_portable(jax.jit(_pure_step(policy)), platforms, param_specs, obs, ids, mask)
     (out / FILES["exported"]).write_bytes(exported.serialize())
     save_file(arrays, str(out / FILES["params"]))
     (out / FILES["tokenizer"]).write_bytes(policy.tokenizer.to_bytes())

@@ -32,6 +32,7 @@ from vla3d_jax.export.artifact import (
     _flatten,
     _sha,
     _string_keys,
+    export_portable,
     read_manifest,
     unflatten,
 )
@@ -104,7 +105,7 @@ def export_world_model(
     steps = {}
     for name in STEPS:
         fn = jax.jit(_pure(wm, wm.steps[name]))
-        exported = jax.export.export(fn, platforms=tuple(platforms))(param_specs, *specs[name])
+        exported = export_portable(fn, platforms, param_specs, *specs[name])
         (out / FILES[name]).write_bytes(exported.serialize())
         steps[name] = {
             "inputs": _describe(specs[name]),

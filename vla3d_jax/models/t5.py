@@ -6,6 +6,8 @@ The VLA model calls `embed`, splices scene embeddings into the sequence, then ca
 embeddings. Dropout is active only when a call is given `rngs` with a "dropout" stream.
 """
 
+import contextlib
+import contextvars
 import dataclasses
 from typing import NamedTuple
 
@@ -463,12 +465,34 @@ class T5(nnx.Module):
         return logits, cache._replace(self_k=tuple(new_k), self_v=tuple(new_v))
 
 
+_PORTABLE = contextvars.ContextVar("t5_portable_layouts", default=False)
+
+
+@contextlib.contextmanager
+def portable_layouts():
+    """Within it, the programs traced leave every memory layout to XLA (no layout constraint):
+    for `jax.export`, which does not serialise layout constraints (no compatibility guarantee).
+    An exported decode step therefore runs without the row-major kernels of `StepWeights`."""
+    token = _PORTABLE.set(True)
+    try:
+        yield
+    finally:
+        _PORTABLE.reset(token)
+
+
 def _row_major(x: jax.Array) -> jax.Array:
-    """x laid out row-major in memory, on a GPU: XLA would otherwise give a transposed array the
-    layout of its source (no copy), which turns the step's reductions back into column ones."""
-    if jax.default_backend() != "gpu":
+    """x laid out row-major in memory where the program is compiled for a GPU: XLA would
+    otherwise give a transposed array the layout of its source (no copy), which turns the step's
+    reductions back into column ones. Elsewhere, and under `portable_layouts`, x as it is."""
+    if _PORTABLE.get():
         return x
-    return with_layout_constraint(x, Layout(tuple(range(x.ndim))))
+    row_major = Layout(tuple(range(x.ndim)))
+    return jax.lax.platform_dependent(
+        x,
+        cuda=lambda y: with_layout_constraint(y, row_major),
+        rocm=lambda y: with_layout_constraint(y, row_major),
+        default=lambda y: y,
+    )
 
 
 def _step_weights(block: DecoderBlock, dtype: str) -> StepWeights:
