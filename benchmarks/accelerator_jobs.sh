@@ -27,6 +27,10 @@ WANT=" $* "
 
 . benchmarks/job.sh
 
+# Batch-1 action latency with the row-major step kernels and the norms folded into them (98
+# kernels per token in a deviceless H100 compile, 196 before): 24.5 ms on one H200 before.
+job infer_small 240 python -m experiments.bench infer --preset small --sampler voxel --num-beams 1 \
+  --json "$OUT/infer_small.json"
 # The flat caster with camera-frame rays and one cap test per capsule, rendering alone at batch
 # 4096 (about 90 s with the compile): 159.7k frames/s on one H200 before the change.
 job render_4096 200 python -m experiments.bench env --parts render --batch-sizes 4096 --no-gl \
