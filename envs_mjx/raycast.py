@@ -262,12 +262,20 @@ def _geom_groups(camera: "Camera", m: mjx.Model, d: mjx.Data):
         yield kind, tri, xs + (() if tri is None else (tri,))
 
 
+def _geom_frames(rot_g: jax.Array, pos_g: jax.Array, pnt: jax.Array, rot: jax.Array):
+    """For geoms of rotations `rot_g: [..., 3, 3]` at `pos_g: [..., 3]`: the rotation from the
+    camera frame to each geom's frame [..., 3, 3] and the camera origin in each geom's frame
+    [..., 3]."""
+    rot_t = jnp.swapaxes(rot_g, -1, -2)
+    return rot_t @ rot, jnp.einsum("...ij,...j->...i", rot_t, pnt - pos_g)
+
+
 def _hit(kind: int, pnt, rot, dirs, carry, x):
     """Carry (distance, geom id, camera-frame normal) after testing the rays against one geom
     `x`."""
     (dist, geom, normal), (g, rot_g, pos_g, size_g) = carry, x[:4]
-    p = rot_g.T @ (pnt - pos_g)  # the ray origin in the geom frame
-    a = _entries(rot_g.T @ rot)  # camera frame -> geom frame
+    frame, p = _geom_frames(rot_g, pos_g, pnt, rot)
+    a = _entries(frame)
     v = _rays_in(a, dirs)
     if kind == _G.mjGEOM_MESH:
         t, local = _hit_mesh(x[4], p, v)
@@ -324,16 +332,16 @@ def _cast_flat(camera: "Camera", m: mjx.Model, d: mjx.Data, pnt, rot, dirs, boun
     the types are combined in that order taking strictly nearer hits, and meshes come last."""
     del bounds
     dist, geom, _ = _empty(dirs)
+    frames, origins = _geom_frames(d.geom_xmat, d.geom_xpos, pnt, rot)  # every geom's
     kinds, meshes = [], []
     for kind, _, xs in _geom_groups(camera, m, d):
         if kind == _G.mjGEOM_MESH:
             meshes.append(xs)
             continue
         kinds.append(kind)
-        ids, rot_g, pos_g, size_g = (jnp.asarray(x) for x in xs)
-        frame = jnp.swapaxes(rot_g, -1, -2) @ rot  # [G, 3, 3]: camera frame -> geom frame
-        p = jnp.einsum("gji,gj->gi", rot_g, pnt - pos_g)  # ray origin in each geom's frame
-        v = _rays_in(_entries(frame[:, None]), dirs)  # 3 x [G, P]
+        ids, size_g = xs[0], jnp.asarray(xs[3])
+        p = origins[ids]
+        v = _rays_in(_entries(frames[ids][:, None]), dirs)  # 3 x [G, P]
         t = _hit_primitive(
             kind, [size_g[:, i, None] for i in range(3)], [p[:, i, None] for i in range(3)], v
         )
@@ -343,9 +351,7 @@ def _cast_flat(camera: "Camera", m: mjx.Model, d: mjx.Data, pnt, rot, dirs, boun
         take = near[0] < dist  # only strictly nearer: ties stay with the earlier type
         dist, geom = jnp.where(take, near[0], dist), jnp.where(take, near[1], geom)
     # The per-geom values every pixel needs for its normal, one row each, gathered by hit geom.
-    frame = jnp.swapaxes(d.geom_xmat, -1, -2) @ rot  # [ngeom, 3, 3]
-    origin = jnp.einsum("gji,gj->gi", d.geom_xmat, pnt - d.geom_xpos)
-    table = jnp.concatenate([frame.reshape(-1, 9), origin, m.geom_size], axis=1).T  # [15, ngeom]
+    table = jnp.concatenate([frames.reshape(-1, 9), origins, m.geom_size], axis=1).T  # [15, G]
     g = jnp.maximum(geom, 0)
     rows = [row[g] for row in table]  # 15 x [P]: one gather per value, which XLA fuses
     frame_p = [[rows[3 * i + j] for j in range(3)] for i in range(3)]

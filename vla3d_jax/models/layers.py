@@ -35,10 +35,14 @@ class RMSNorm(nnx.Module):
         self.eps, self.dtype = eps, dtype
         self.scale = nnx.Param(jnp.ones((dim,), param_dtype))
 
+    def inv_rms(self, x: jax.Array) -> jax.Array:
+        """x: [..., D] -> 1 / sqrt(mean(x^2) + eps) [..., 1], float32."""
+        x = x.astype(jnp.float32)
+        return jax.lax.rsqrt(jnp.mean(jnp.square(x), axis=-1, keepdims=True) + self.eps)
+
     def __call__(self, x: jax.Array) -> jax.Array:
         """x: [..., D] -> [..., D] in `dtype`."""
-        x = x.astype(jnp.float32)
-        x = x * jax.lax.rsqrt(jnp.mean(jnp.square(x), axis=-1, keepdims=True) + self.eps)
+        x = x.astype(jnp.float32) * self.inv_rms(x)
         return (x * self.scale[...].astype(jnp.float32)).astype(self.dtype)
 
 

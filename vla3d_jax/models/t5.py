@@ -238,10 +238,8 @@ def _times(x: jax.Array, w: jax.Array) -> jax.Array:
 def _norm_times(norm: RMSNorm, x: jax.Array, w: jax.Array) -> jax.Array:
     """`norm(x)` times a kernel w [O, I] that holds the norm's scale (`StepWeights`): x times w,
     then over the root mean square of x, so that the normalised x is never a kernel's output."""
-    x32 = x.astype(jnp.float32)
-    inv_rms = jax.lax.rsqrt(jnp.mean(jnp.square(x32), axis=-1, keepdims=True) + norm.eps)
     y = jnp.einsum("...i,oi->...o", x, w, preferred_element_type=jnp.float32)
-    return (y * inv_rms).astype(norm.dtype)
+    return (y * norm.inv_rms(x)).astype(norm.dtype)
 
 
 def _step_attend(q, k, v, bias, mask) -> jax.Array:
