@@ -145,12 +145,15 @@ def test_counted_flops_match_the_analytic_t5_count():
 
         return jax.grad(loss)(params)
 
-    counted = bm.counted_flops(jax.jit(grads).lower(params).compile())
+    lowered = jax.jit(grads).lower(params)
+    counted = bm.counted_flops(lowered)
+    # The backend's own analysis of the compiled program (all of it on CPU) agrees here.
+    assert bm.counted_flops(lowered.compile()) == pytest.approx(counted, rel=0.05)
     analytic = bm.t5_train_flops(cfg, b, le, ld)
     assert analytic["total"] == analytic["matmul"] + analytic["attention"]
     assert 0.97 < counted / analytic["total"] < 1.1, (counted, analytic)
     with pytest.raises(RuntimeError, match="reports no FLOPs"):
-        bm.counted_flops(jax.jit(lambda a: a).lower(np.zeros(3)).compile())
+        bm.counted_flops(jax.jit(lambda a: a).lower(np.zeros(3)))
 
 
 def test_peak_table_and_config_errors():

@@ -24,11 +24,11 @@ from flax import nnx
 from vla3d_jax import sharding
 from vla3d_jax.bench_model import (
     _compile,
+    _compile_counted,
     _fmt,
     _peak_memory,
     _print_table,
     _timed,
-    counted_flops,
     hardware,
     peak_flops,
 )
@@ -158,8 +158,7 @@ def bench_train_part(part: str, cfg: DiffusionBench, mcfgs: dict) -> dict[str, A
     batch = sharding.shard_batch(batch, mesh)
     rng = jax.random.key(cfg.seed + 1)
     leaves = step.leaves(state)  # the flat program, as the training loop calls it
-    compiled, compile_s = _compile(step.flat, leaves, batch, rng)
-    flops = counted_flops(compiled)
+    compiled, compile_s, flops = _compile_counted(step.flat, leaves, batch, rng)
 
     def call():
         nonlocal leaves

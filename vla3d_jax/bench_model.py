@@ -173,9 +173,12 @@ class InferBench(ModelBench):
 # ------------------------------------------------------------------------------ FLOP counts
 
 
-def counted_flops(compiled: Any) -> float:
-    """FLOPs of one call of a compiled program (per device) from XLA's cost analysis."""
-    analysis = compiled.cost_analysis()
+def counted_flops(program: Any) -> float:
+    """FLOPs of one call of a program (per device) from XLA's cost analysis. Pass the lowered
+    program (`jax.jit(f).lower(...)`): it still holds every dot and convolution, of the forward
+    and the backward pass, of all the model's parts. A compiled program's analysis is the
+    backend's, and on GPU it leaves out what runs as library calls (cuBLAS GEMMs)."""
+    analysis = program.cost_analysis()
     if isinstance(analysis, list | tuple):  # older JAX: one dict per program
         analysis = analysis[0] if analysis else {}
     flops = (analysis or {}).get("flops")
@@ -219,9 +222,18 @@ def _timed(fn: Callable[[], Any], warmup: int, runs: int) -> dict[str, float]:
 
 
 def _compile(jitted: Any, *args: Any) -> tuple[Any, float]:
+    compiled, seconds, _ = _compile_counted(jitted, *args)
+    return compiled, seconds
+
+
+def _compile_counted(jitted: Any, *args: Any) -> tuple[Any, float, float]:
+    """The compiled program, the seconds lowering and compiling took, and the FLOPs counted on
+    the lowered program (`counted_flops`)."""
     t0 = time.perf_counter()
-    compiled = jitted.lower(*args).compile()
-    return compiled, time.perf_counter() - t0
+    lowered = jitted.lower(*args)
+    compiled = lowered.compile()
+    seconds = time.perf_counter() - t0
+    return compiled, seconds, counted_flops(lowered)
 
 
 def _peak_memory(device: jax.Device) -> int | None:
@@ -329,9 +341,8 @@ def bench_train(cfg: TrainBench) -> dict[str, Any]:
     print(f"model, optimiser state and batch built in {time.perf_counter() - t0:.1f} s", flush=True)
     # The flat program, as the training loop calls it (see `TrainStep`).
     leaves = prog.step.leaves(prog.state)
-    compiled, compile_s = _compile(prog.step.flat, leaves, prog.batch, prog.rng)
+    compiled, compile_s, flops = _compile_counted(prog.step.flat, leaves, prog.batch, prog.rng)
     print(f"train step compiled in {compile_s:.1f} s", flush=True)
-    flops = counted_flops(compiled)
 
     dispatch = []  # seconds until each call returns, before its result is ready
 
@@ -371,14 +382,14 @@ def bench_train(cfg: TrainBench) -> dict[str, Any]:
         "samples_per_s": b / seconds,
         "tokens_per_s": prog.tokens["total"] / seconds,
         "flops_per_step": flops,
-        "flops_counted": "XLA cost analysis of the compiled train step, per device",
+        "flops_counted": "XLA cost analysis of the lowered train step (every part, forward and "
+        "backward), per device",
         "t5_analytic_flops_per_step": {k: v / cfg.devices for k, v in analytic.items()},
         "flops_per_s": flops / seconds,
         "peak_flops": peak,
         "mfu": None if peak is None else flops / seconds / peak,
-        # On GPU, XLA's cost analysis counted fewer FLOPs than the T5 alone has (presumably it
-        # skips library calls), so MFU from the analytic T5 count (a lower bound for the whole
-        # model: the encoder and Q-Former are left out) is the one to compare with PyTorch's.
+        # MFU from the analytic T5 count alone (the encoder, Q-Former and head left out) is the
+        # one to compare with PyTorch's T5 step.
         "mfu_t5_analytic": None
         if peak is None
         else analytic["total"] / cfg.devices / seconds / peak,
@@ -397,10 +408,11 @@ def bench_train(cfg: TrainBench) -> dict[str, Any]:
          f"{dispatch_s['mean_s'] * 1e3:.2f} / {dispatch_s['p50_s'] * 1e3:.2f}"),
         ("samples/s", f"{result['samples_per_s']:.1f}"),
         ("tokens/s (prompt+scene+answer)", f"{result['tokens_per_s']:.0f}"),
-        ("GFLOP/step counted (XLA)", f"{flops / 1e9:.2f}"),
+        ("GFLOP/step counted (XLA, lowered)", f"{flops / 1e9:.2f}"),
         ("GFLOP/step T5 analytic 6ND+attn", f"{analytic['total'] / cfg.devices / 1e9:.2f}"),
         ("TFLOP/s", f"{flops / seconds / 1e12:.3f}"),
-        ("MFU % (bf16 dense peak)", _fmt(None if peak is None else 100 * result["mfu"], ".1f")),
+        ("MFU % (counted FLOPs, bf16 dense peak)",
+         _fmt(None if peak is None else 100 * result["mfu"], ".1f")),
         ("MFU % (T5 analytic FLOPs)",
          _fmt(None if peak is None else 100 * result["mfu_t5_analytic"], ".1f")),
         ("peak memory GiB", _fmt(None if mem is None else mem / 2**30, ".2f")),
