@@ -46,11 +46,16 @@ job generate_calvin 620 python -m experiments.generate_data --config generate_ca
 # hold the voxel sampler, the reconstruction head and the task-caption repeats. The loop stops
 # with a TimeoutError if the loader blocks (LoopConfig.data_timeout_s) instead of hanging, and a
 # run cut by its job limit saves the step it was on.
+# PRETRAIN_MINUTES and PRETRAIN_STEPS fit both runs to the time there is (default 8.5 and 8000).
 export XLA_PYTHON_CLIENT_PREALLOCATE=false  # the two runs share the GPU
+MINUTES=${PRETRAIN_MINUTES:-8.5}
+STEPS=${PRETRAIN_STEPS:-8000}
+LIMIT=$(python3 -c "print(int(60 * $MINUTES) + 120)")
 for c in pretrain_small pretrain_small_2d; do
-  job "$c" 630 python -m experiments.pretrain --config "$c" --workdir "runs/$c" --overwrite \
-    --loader.workers 6 --loop.max-minutes 8.5 --optimizer.total-steps 8000 \
-    --loop.num-steps 8000 --loop.eval-every 2000 --loop.checkpoint-every 2000 --loop.keep 4 &
+  job "$c" "$LIMIT" python -m experiments.pretrain --config "$c" --workdir "runs/$c" \
+    --overwrite --loader.workers 6 --loop.max-minutes "$MINUTES" --optimizer.total-steps "$STEPS" \
+    --loop.num-steps "$STEPS" --loop.eval-every $((STEPS / 4)) \
+    --loop.checkpoint-every $((STEPS / 4)) --loop.keep 4 &
 done
 wait
 # 2,048 held-out samples (about 300 boxes; one box of the 512-sample tables' 77 was 1.3 points
