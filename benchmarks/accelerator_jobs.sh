@@ -37,10 +37,11 @@ job render_4096 200 python -m experiments.bench env --parts render --batch-sizes
   --camera-backend flat --json "$OUT/render_4096.json"
 # The learning runs next: they need the session's longest stretch. 2,048 episodes with the
 # fixed sim workspace (354 s on one H200 before it; 1,024 took 254 s on one H100); a run cut by
-# its limit resumes with the shards it finished.
-# GEN_EPISODES sets the episodes (default 2048).
+# its limit resumes with the shards it finished. GEN_EPISODES sets the episodes (default 2048).
+# 512 worlds per shard: a warm shard of 128 or 256 worlds took the same 21-26 s (the recording's
+# 360 steps are latency-bound at these batches), so fewer, larger shards take less time.
 job generate_calvin 620 python -m experiments.generate_data --config generate_calvin \
-  --out data/calvin --episodes "${GEN_EPISODES:-2048}" --episodes-per-shard 256 --resume
+  --out data/calvin --episodes "${GEN_EPISODES:-2048}" --episodes-per-shard 512 --resume
 # The 3D run and the 2D-only one like for like: the same data, 8,000 steps each on the same
 # schedule, side by side on the GPU (two processes on one GPU run more steps per second in all
 # than one alone: on one H200 two such runs made 22 steps/s each, one alone 33.6). The configs
