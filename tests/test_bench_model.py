@@ -169,6 +169,12 @@ def test_peak_table_and_config_errors():
     assert not bm.TrainBench().model_config().recon.enabled  # the backbone alone by default
     with_head = bm.TrainBench(recon=bm.SceneReconConfig(weight=1.0)).model_config()
     assert with_head.recon.enabled and with_head.encoder.mode == "3d"
+    preset = bm.TrainBench().model_config()
+    assert (preset.t5.dropout_rate, preset.qformer.dropout) == (0.1, 0.1)
+    no_drop = bm.TrainBench(dropout=0.0).model_config()
+    assert (no_drop.t5.dropout_rate, no_drop.qformer.dropout) == (0.0, 0.0)
+    with pytest.raises(ValueError, match=r"dropout must be in \[0, 1\) or None, got 1.0"):
+        bm.TrainBench(dropout=1.0)
     with pytest.raises(ValueError, match="preset must be one of"):
         bm.TrainBench(preset="large")
     with pytest.raises(ValueError, match="batch_size must be an int >= 1"):

@@ -126,16 +126,28 @@ class TrainBench(ModelBench):
     # The scene reconstruction head beside the token loss ("vla" part); `--recon.weight 1` times
     # the step as `pretrain_small` trains it. Off by default: the backbone alone.
     recon: SceneReconConfig = SceneReconConfig()
+    # Dropout rate of the T5 and the Q-Former; None: the preset's (0.1). `--dropout 0` times the
+    # step without the random masks, to tell what they cost.
+    dropout: float | None = None
 
     def __post_init__(self):
         super().__post_init__()
+        if self.dropout is not None and not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"TrainBench.dropout must be in [0, 1) or None, got {self.dropout}")
         if self.part not in ("vla", "t5"):
             raise ValueError(f"TrainBench.part must be 'vla' or 't5', got {self.part!r}")
         if self.peak_flops is not None and not self.peak_flops > 0:
             raise ValueError(f"TrainBench.peak_flops must be > 0 or None, got {self.peak_flops}")
 
     def model_config(self) -> VLAConfig:
-        return dataclasses.replace(super().model_config(), recon=self.recon)
+        vcfg = dataclasses.replace(super().model_config(), recon=self.recon)
+        if self.dropout is None:
+            return vcfg
+        return dataclasses.replace(
+            vcfg,
+            t5=dataclasses.replace(vcfg.t5, dropout_rate=self.dropout),
+            qformer=dataclasses.replace(vcfg.qformer, dropout=self.dropout),
+        )
 
 
 @dataclasses.dataclass(frozen=True)
