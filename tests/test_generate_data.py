@@ -67,11 +67,11 @@ def test_resume_after_interrupt_loses_and_duplicates_nothing(first, tmp_path, mo
     out, _ = first
     real = gen._batch
 
-    def crash_on_second(cfg, recorder, annotator, out_, b):
+    def crash_on_second(cfg, annotator, out_, b, episodes, counts):
         if b == 1:
             (out_ / "train-00001.array_record.tmp").write_bytes(b"half a shard")
             raise KeyboardInterrupt
-        return real(cfg, recorder, annotator, out_, b)
+        return real(cfg, annotator, out_, b, episodes, counts)
 
     monkeypatch.setattr(gen, "_batch", crash_on_second)
     c = tmp_path / "c"

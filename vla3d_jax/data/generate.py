@@ -175,12 +175,23 @@ def _episode_records(
     return split, records, [s.family for s in samples], clipped
 
 
+def _simulate(cfg: GenerateConfig, recorder: Recorder, b: int) -> tuple[list[Episode], dict, float]:
+    """Roll out batch `b` -> (its kept episodes, counts, seconds it took)."""
+    t0 = time.perf_counter()
+    episodes, counts = recorder.record(cfg.seed, np.arange(*_span(cfg, b)), cfg.episodes_per_shard)
+    return episodes, counts, time.perf_counter() - t0
+
+
 def _batch(
-    cfg: GenerateConfig, recorder: Recorder, annotator: Annotator, out: Path, b: int
+    cfg: GenerateConfig,
+    annotator: Annotator,
+    out: Path,
+    b: int,
+    episodes: list[Episode],
+    counts: dict[str, int],
 ) -> dict[str, Any]:
-    """Simulate, annotate and write batch `b`; return its manifest entry."""
+    """Annotate and write batch `b` from its simulated episodes; return its manifest entry."""
     indices = np.arange(*_span(cfg, b))
-    episodes, counts = recorder.record(cfg.seed, indices, pad_to=cfg.episodes_per_shard)
     records: dict[str, list[bytes]] = {s: [] for s in SPLITS}
     record_families: dict[str, list[str]] = {s: [] for s in SPLITS}
     tasks: dict[str, int] = {}
@@ -352,14 +363,27 @@ def generate(cfg: GenerateConfig, progress: bool = True) -> dict[str, Any]:
         total=cfg.episodes, initial=finished, unit="ep", disable=not progress, desc="generate"
     )
     t0, attempted = time.perf_counter(), 0
-    for b in todo:
-        entry = _batch(cfg, recorder, annotator, out, b)
-        manifest["shards"].append(entry)
-        shards.save_manifest(out, manifest)
-        n = entry["indices"][1] - entry["indices"][0]
-        attempted += n
-        bar.update(n)
-        bar.set_postfix(ep_s=f"{attempted / (time.perf_counter() - t0):.2f}", refresh=False)
+    # The next batch is simulated (on the device) while the host annotates and writes this one.
+    # An interrupt waits for the simulation in flight; every shard written is in the manifest.
+    with ThreadPoolExecutor(1) as sim:
+        pending = sim.submit(_simulate, cfg, recorder, todo[0]) if todo else None
+        for i, b in enumerate(todo):
+            episodes, counts, sim_s = pending.result()
+            if i + 1 < len(todo):
+                pending = sim.submit(_simulate, cfg, recorder, todo[i + 1])
+            t_host = time.perf_counter()
+            entry = _batch(cfg, annotator, out, b, episodes, counts)
+            manifest["shards"].append(entry)
+            shards.save_manifest(out, manifest)
+            n = entry["indices"][1] - entry["indices"][0]
+            attempted += n
+            bar.update(n)
+            bar.set_postfix(
+                ep_s=f"{attempted / (time.perf_counter() - t0):.2f}",
+                sim_s=f"{sim_s:.1f}",
+                host_s=f"{time.perf_counter() - t_host:.1f}",
+                refresh=False,
+            )
     bar.close()
     return _finish(cfg, recorder, out, manifest)
 
