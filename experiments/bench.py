@@ -269,28 +269,31 @@ def _time_generation(cfg: DataBench, out: str) -> dict[str, Any]:
         base, out=out, episodes=cfg.episodes, episodes_per_shard=cfg.episodes_per_shard,
         overwrite=True,
     )  # fmt: skip
-    times: list[float] = []
+    # When each batch is written, from the start: the next batch is simulated while one is
+    # written, so the steady rate is read between the first and the last batch written.
+    done: list[float] = []
     real = gen._batch
 
     def timed(*args):
-        t0 = time.perf_counter()
         entry = real(*args)
-        times.append(time.perf_counter() - t0)
+        done.append(time.perf_counter() - t0)
         return entry
 
     gen._batch = timed
     try:
+        t0 = time.perf_counter()
         info = gen.generate(gcfg, progress=False)
     finally:
         gen._batch = real
-    steady = times[1:] or times
+    batches = len(done) - 1 if len(done) > 1 else 1
+    steady_s = done[-1] - done[0] if len(done) > 1 else done[0]
     records = sum(info["num_records"].values())
     return {
         "image_size": list(gcfg.record.image_size),
         "views": list(gcfg.record.views),
-        "first_batch_s": times[0],
-        "episodes_per_s": gcfg.episodes_per_shard * len(steady) / sum(steady),
-        "samples_per_s": records / len(times) * len(steady) / sum(steady),
+        "first_batch_s": done[0],
+        "episodes_per_s": gcfg.episodes_per_shard * batches / steady_s,
+        "samples_per_s": records / len(done) * batches / steady_s,
         "samples_per_episode": records / max(info["episodes"]["kept"], 1),
     }
 
