@@ -46,7 +46,9 @@ class GenerateConfig:
 
     out: str = "data/calvin"  # output directory
     episodes: int = 2048  # episode indices 0..episodes-1 are attempted (failures are dropped)
-    episodes_per_shard: int = 64  # worlds simulated in one batch = episodes per shard
+    # Worlds simulated in one batch = episodes per shard. Two batches are in host memory at
+    # once: the next is simulated while this one is annotated and written.
+    episodes_per_shard: int = 64
     seed: int = 0  # everything is a function of it
     val_fraction: float = 0.1  # share of episodes held out (by a hash of the episode index)
     record: RecordConfig = RecordConfig()
