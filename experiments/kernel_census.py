@@ -20,7 +20,6 @@ Programs:
 
 import collections
 import dataclasses
-import json
 import math
 import os
 import re
@@ -195,9 +194,10 @@ def main(cfg: KernelCensus) -> dict[str, Any]:
         top = ", ".join(f"{k} {n}" for k, n in list(c["by_kind"].items())[:4])
         print(f"{label:8s} {c['launches']:5d} launches, {c['large_launches']:3d} large  ({top})")
     if cfg.json:
+        from vla3d_jax.runtime import write_json
+
         os.makedirs(os.path.dirname(os.path.abspath(cfg.json)), exist_ok=True)
-        with open(cfg.json, "w") as f:
-            json.dump(result, f, indent=2)
+        write_json(cfg.json, result)
         print(f"wrote {cfg.json}")
     return result
 
